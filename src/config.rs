@@ -1,0 +1,832 @@
+//! Typed configuration. Every section has Aliengo defaults; the shipped files spell them out.
+//! Unknown keys, wrong types and out-of-range values are refused with the file and the key.
+
+use std::fmt::Write as _;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::robot::joints::{DEFAULT_SDK_INDEX_OF_POLICY, JointMap};
+
+/// A configuration that could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{path}: cannot read: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("{path}: invalid configuration:\n{problems}")]
+    Invalid { path: PathBuf, problems: String },
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub robot: RobotConfig,
+    #[serde(rename = "loop")]
+    pub control_loop: LoopConfig,
+    pub joints: JointsConfig,
+    pub policy: PolicyConfig,
+    pub modes: ModesConfig,
+    pub safety: SafetyConfig,
+    pub command: CommandConfig,
+    pub ipc: IpcConfig,
+    pub link: LinkConfig,
+    pub plant: PlantConfig,
+    /// The directory relative paths in this file are resolved against (not a key).
+    #[serde(skip)]
+    pub base_dir: PathBuf,
+}
+
+/// Where the robot is and where we listen.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotConfig {
+    /// The robot's motion controller, `HOST:PORT`.
+    pub address: SocketAddr,
+    /// Our local socket, `HOST:PORT` (port 0 = any free port).
+    pub bind: SocketAddr,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopConfig {
+    pub rate_hz: f64,
+    /// The policy runs every `policy_decimation`-th tick (500 Hz / 10 = 50 Hz, as trained).
+    pub policy_decimation: u32,
+    /// SCHED_FIFO priority 1..99; 0 leaves the default scheduler.
+    pub sched_fifo_priority: i32,
+    /// CPUs to pin the loop thread to; empty = no pinning.
+    pub cpu_affinity: Vec<usize>,
+    pub mlockall: bool,
+    /// Refuse to start when a real-time request above is refused (otherwise warn loudly).
+    pub realtime_required: bool,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PerJoint {
+    pub hip: f32,
+    pub thigh: f32,
+    pub calf: f32,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct JointsConfig {
+    /// `policy[i] = sdk[sdk_index_of_policy[i]]`.
+    pub sdk_index_of_policy: [usize; 12],
+    /// The policy's default pose, rad, the same for every leg.
+    pub default_pose_rad: PerJoint,
+    /// Position limits, rad, for the left legs; right hips are mirrored.
+    pub hip_limits_rad: [f32; 2],
+    pub thigh_limits_rad: [f32; 2],
+    pub calf_limits_rad: [f32; 2],
+    pub torque_limit_nm: PerJoint,
+    pub velocity_limit_radps: PerJoint,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum PdMode {
+    /// The laptop computes torques every tick and sends them as feed-forward torque.
+    Host,
+    /// The laptop sends targets and gains; the motor drivers close the loop.
+    Motor,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum HistoryStart {
+    /// The history starts as zeros, like the training buffer.
+    Zeros,
+    /// The history starts filled with the first observation.
+    First,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObsScales {
+    pub command: [f32; 3],
+    pub ang_vel: f32,
+    pub dof_pos: f32,
+    pub dof_vel: f32,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    /// The ONNX model, relative to this file.
+    pub model: PathBuf,
+    pub action_scale: f32,
+    pub kp: f32,
+    pub kd: f32,
+    pub pd: PdMode,
+    pub history_start: HistoryStart,
+    pub obs_scales: ObsScales,
+    pub clip_obs: f32,
+    pub clip_actions: f32,
+    /// The network's velocity output divided by this is m/s.
+    pub est_vel_scale: f32,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModesConfig {
+    /// StandUp: time to interpolate from the measured pose to the default pose.
+    pub stand_duration_s: f32,
+    pub stand_kp: f32,
+    pub stand_kd: f32,
+    /// SitDown: time to interpolate to the sitting pose, then damping.
+    pub sit_duration_s: f32,
+    pub sit_pose_rad: PerJoint,
+    /// Damping: velocity gain with zero position gain.
+    pub damping_kd: f32,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafetyConfig {
+    /// No valid state frame for this long -> Damping.
+    pub silence_timeout_ms: f32,
+    /// |roll| or |pitch| beyond these -> Damping (fall).
+    pub max_roll_rad: f32,
+    pub max_pitch_rad: f32,
+    /// Measured q beyond a limit by more than this -> Damping.
+    pub joint_limit_margin_rad: f32,
+    /// Unitree's PowerProtect: a counter rises each tick sum|tau·dq| exceeds this.
+    pub power_limit_w: f32,
+    pub power_trip_count: u32,
+    /// Remote buttons (names as in the wire spec) that together trigger the e-stop.
+    pub estop_buttons: Vec<String>,
+    /// Run everything, send only damping frames.
+    pub dry_run: bool,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CommandConfig {
+    pub max_vx_mps: f32,
+    pub max_vy_mps: f32,
+    pub max_wz_radps: f32,
+    pub docking_max_vx_mps: f32,
+    pub docking_max_vy_mps: f32,
+    pub docking_max_wz_radps: f32,
+    /// A velocity command falls back to zero after this long unless renewed.
+    pub timeout_s: f32,
+    /// Use the handheld remote's sticks (they win over the CLI while deflected).
+    pub remote_enabled: bool,
+    pub remote_deadband: f32,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct IpcConfig {
+    /// Separates several services on one machine (`--instance` overrides it).
+    pub instance: String,
+}
+
+/// The zenoh link to the UAV.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkConfig {
+    pub enabled: bool,
+    /// "peer" or "client".
+    pub mode: String,
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+    pub multicast_scouting: bool,
+    pub request_key: String,
+    pub imu_key: String,
+    pub velocity_key: String,
+    pub status_key: String,
+    /// A docking request holds for this long unless refreshed.
+    pub lease_s: f32,
+    pub publish_rate_hz: f32,
+    /// Publish state also outside docking.
+    pub publish_always: bool,
+    /// The Safety Period: calm metric window and weights.
+    pub calm_window_s: f32,
+    pub calm_w_omega: f32,
+    pub calm_w_roll: f32,
+    pub calm_w_pitch: f32,
+    pub calm_bound: f32,
+    /// A zenoh json5 file merged over the settings above (TLS, access control).
+    pub zenoh_config: Option<PathBuf>,
+    /// Frame id written in ROS message headers.
+    pub frame_id: String,
+}
+
+/// The stub leg plant: an Aliengo hanging on a test stand.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlantConfig {
+    /// Physics rate; the plant integrates several substeps per command.
+    pub physics_rate_hz: f64,
+    /// Stand orientation, degrees.
+    pub tilt_roll_deg: f32,
+    pub tilt_pitch_deg: f32,
+    pub gyro_noise_std_radps: f32,
+    /// Reflected rotor inertia, kg·m² per joint.
+    pub rotor_inertia_kgm2: PerJoint,
+    pub viscous_friction_nms: f32,
+    pub coulomb_friction_nm: f32,
+    /// Pose at start, rad.
+    pub initial_pose_rad: PerJoint,
+    pub seed: u64,
+    pub faults: FaultConfig,
+}
+
+/// Faults the stub plant can inject, each off by default.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct FaultConfig {
+    /// Probability that a reply is dropped.
+    pub loss_probability: f64,
+    /// Every `burst_every` replies, drop `burst_length` in a row (0 = off).
+    pub burst_every: u32,
+    pub burst_length: u32,
+    pub extra_delay_ms: f64,
+    pub corrupt_crc_probability: f64,
+    pub truncate_probability: f64,
+    pub nan_probability: f64,
+    pub old_firmware_probability: f64,
+    /// Go silent for `silent_for_ms` starting `silent_after_ms` after the first command.
+    pub silent_after_ms: Option<f64>,
+    pub silent_for_ms: f64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            robot: RobotConfig::default(),
+            control_loop: LoopConfig::default(),
+            joints: JointsConfig::default(),
+            policy: PolicyConfig::default(),
+            modes: ModesConfig::default(),
+            safety: SafetyConfig::default(),
+            command: CommandConfig::default(),
+            ipc: IpcConfig::default(),
+            link: LinkConfig::default(),
+            plant: PlantConfig::default(),
+            base_dir: PathBuf::from("."),
+        }
+    }
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        RobotConfig {
+            address: "192.168.123.10:8007".parse().unwrap(),
+            bind: "0.0.0.0:8080".parse().unwrap(),
+        }
+    }
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        LoopConfig {
+            rate_hz: 500.0,
+            policy_decimation: 10,
+            sched_fifo_priority: 0,
+            cpu_affinity: Vec::new(),
+            mlockall: false,
+            realtime_required: false,
+        }
+    }
+}
+
+impl Default for PerJoint {
+    fn default() -> Self {
+        PerJoint {
+            hip: 0.0,
+            thigh: 0.0,
+            calf: 0.0,
+        }
+    }
+}
+
+impl PerJoint {
+    pub const fn new(hip: f32, thigh: f32, calf: f32) -> PerJoint {
+        PerJoint { hip, thigh, calf }
+    }
+
+    /// The value for SDK joint index `i`.
+    pub fn for_sdk_index(&self, i: usize) -> f32 {
+        match i % 3 {
+            0 => self.hip,
+            1 => self.thigh,
+            _ => self.calf,
+        }
+    }
+
+    /// All twelve joints in SDK order.
+    pub fn sdk_array(&self) -> [f32; 12] {
+        std::array::from_fn(|i| self.for_sdk_index(i))
+    }
+}
+
+impl Default for JointsConfig {
+    fn default() -> Self {
+        JointsConfig {
+            sdk_index_of_policy: DEFAULT_SDK_INDEX_OF_POLICY,
+            default_pose_rad: PerJoint::new(0.0, 0.8, -1.5),
+            hip_limits_rad: [-0.873, 1.047],
+            thigh_limits_rad: [-0.524, 3.927],
+            calf_limits_rad: [-2.775, -0.611],
+            torque_limit_nm: PerJoint::new(35.278, 35.278, 44.4),
+            velocity_limit_radps: PerJoint::new(20.0, 20.0, 15.89),
+        }
+    }
+}
+
+impl JointsConfig {
+    pub fn map(&self) -> JointMap {
+        JointMap::new(self.sdk_index_of_policy).expect("validated at load")
+    }
+
+    /// Position limits `[lo, hi]` of SDK joint `i`, with the right hips mirrored.
+    pub fn limits_rad(&self, i: usize) -> [f32; 2] {
+        match i % 3 {
+            0 if crate::robot::joints::is_right_leg_sdk(i) => {
+                [-self.hip_limits_rad[1], -self.hip_limits_rad[0]]
+            }
+            0 => self.hip_limits_rad,
+            1 => self.thigh_limits_rad,
+            _ => self.calf_limits_rad,
+        }
+    }
+}
+
+impl Default for ObsScales {
+    fn default() -> Self {
+        ObsScales {
+            command: [2.0, 2.0, 0.25],
+            ang_vel: 0.25,
+            dof_pos: 1.0,
+            dof_vel: 0.05,
+        }
+    }
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        PolicyConfig {
+            model: PathBuf::from("../policies/himha_test.onnx"),
+            action_scale: 0.5,
+            kp: 40.0,
+            kd: 2.0,
+            pd: PdMode::Host,
+            history_start: HistoryStart::Zeros,
+            obs_scales: ObsScales::default(),
+            clip_obs: 100.0,
+            clip_actions: 100.0,
+            est_vel_scale: 2.0,
+        }
+    }
+}
+
+impl Default for ModesConfig {
+    fn default() -> Self {
+        ModesConfig {
+            stand_duration_s: 2.0,
+            stand_kp: 80.0,
+            stand_kd: 3.0,
+            sit_duration_s: 2.0,
+            sit_pose_rad: PerJoint::new(0.0, 1.2, -2.6),
+            damping_kd: 3.0,
+        }
+    }
+}
+
+impl Default for SafetyConfig {
+    fn default() -> Self {
+        SafetyConfig {
+            silence_timeout_ms: 20.0,
+            max_roll_rad: 0.8,
+            max_pitch_rad: 0.8,
+            joint_limit_margin_rad: 0.05,
+            power_limit_w: 1000.0,
+            power_trip_count: 5,
+            estop_buttons: vec!["L2".into(), "B".into()],
+            dry_run: false,
+        }
+    }
+}
+
+impl Default for CommandConfig {
+    fn default() -> Self {
+        CommandConfig {
+            max_vx_mps: 1.0,
+            max_vy_mps: 0.5,
+            max_wz_radps: 1.0,
+            docking_max_vx_mps: 0.3,
+            docking_max_vy_mps: 0.1,
+            docking_max_wz_radps: 0.2,
+            timeout_s: 0.5,
+            remote_enabled: true,
+            remote_deadband: 0.05,
+        }
+    }
+}
+
+impl Default for IpcConfig {
+    fn default() -> Self {
+        IpcConfig {
+            instance: "himha".into(),
+        }
+    }
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        LinkConfig {
+            enabled: false,
+            mode: "peer".into(),
+            listen: vec!["tcp/0.0.0.0:7447".into()],
+            connect: Vec::new(),
+            multicast_scouting: false,
+            request_key: "quadruped/docking/request".into(),
+            imu_key: "quadruped/imu".into(),
+            velocity_key: "quadruped/velocity".into(),
+            status_key: "quadruped/docking/status".into(),
+            lease_s: 1.0,
+            publish_rate_hz: 50.0,
+            publish_always: false,
+            calm_window_s: 1.0,
+            calm_w_omega: 1.0,
+            calm_w_roll: 1.0,
+            calm_w_pitch: 1.0,
+            calm_bound: 0.15,
+            zenoh_config: None,
+            frame_id: "quadruped_imu".into(),
+        }
+    }
+}
+
+impl Default for PlantConfig {
+    fn default() -> Self {
+        PlantConfig {
+            physics_rate_hz: 2000.0,
+            tilt_roll_deg: 0.0,
+            tilt_pitch_deg: 0.0,
+            gyro_noise_std_radps: 0.002,
+            rotor_inertia_kgm2: PerJoint::new(0.01, 0.01, 0.01),
+            viscous_friction_nms: 0.2,
+            coulomb_friction_nm: 0.3,
+            initial_pose_rad: PerJoint::new(0.0, 0.0, -0.7),
+            seed: 1,
+            faults: FaultConfig::default(),
+        }
+    }
+}
+
+/// The names of the remote's buttons, in bit order.
+pub const BUTTON_NAMES: [&str; 16] = [
+    "R1", "L1", "start", "select", "R2", "L2", "F1", "F2", "A", "B", "X", "Y", "up", "right",
+    "down", "left",
+];
+
+/// The bit mask of a list of button names.
+pub fn button_mask(names: &[String]) -> Result<u16, String> {
+    let mut mask = 0u16;
+    for n in names {
+        let bit = BUTTON_NAMES
+            .iter()
+            .position(|b| b.eq_ignore_ascii_case(n))
+            .ok_or_else(|| format!("unknown button {n:?} (known: {})", BUTTON_NAMES.join(", ")))?;
+        mask |= 1 << bit;
+    }
+    Ok(mask)
+}
+
+impl Config {
+    /// Reads, parses and validates a TOML file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        let mut cfg = Config::parse(&text, path)?;
+        cfg.base_dir = path
+            .parent()
+            .map(Path::to_owned)
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or_else(|| PathBuf::from("."));
+        Ok(cfg)
+    }
+
+    /// Parses and validates TOML text; `path` only names the source in messages.
+    pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+        cfg.validate().map_err(|problems| ConfigError::Invalid {
+            path: path.to_owned(),
+            problems,
+        })?;
+        Ok(cfg)
+    }
+
+    /// A path from the file resolved against the file's directory.
+    pub fn resolve(&self, p: &Path) -> PathBuf {
+        if p.is_absolute() {
+            p.to_owned()
+        } else {
+            self.base_dir.join(p)
+        }
+    }
+
+    /// The policy period (s).
+    pub fn policy_dt_s(&self) -> f64 {
+        self.control_loop.policy_decimation as f64 / self.control_loop.rate_hz
+    }
+
+    /// All problems at once, one line each, naming the key.
+    pub fn validate(&self) -> Result<(), String> {
+        let mut p = Problems::default();
+        let l = &self.control_loop;
+        p.range("loop.rate_hz", l.rate_hz, 50.0, 2000.0);
+        p.range("loop.policy_decimation", l.policy_decimation as f64, 1.0, 100.0);
+        p.range(
+            "loop.sched_fifo_priority",
+            l.sched_fifo_priority as f64,
+            0.0,
+            99.0,
+        );
+
+        let j = &self.joints;
+        if JointMap::new(j.sdk_index_of_policy).is_err() {
+            p.push(format!(
+                "joints.sdk_index_of_policy = {:?} is not a permutation of 0..11",
+                j.sdk_index_of_policy
+            ));
+        }
+        for (key, lim) in [
+            ("joints.hip_limits_rad", j.hip_limits_rad),
+            ("joints.thigh_limits_rad", j.thigh_limits_rad),
+            ("joints.calf_limits_rad", j.calf_limits_rad),
+        ] {
+            if !(lim[0].is_finite() && lim[1].is_finite() && lim[0] < lim[1]) {
+                p.push(format!("{key} = {lim:?} must be [lower, upper] with lower < upper"));
+            } else if lim[0] < -std::f32::consts::PI * 2.0 || lim[1] > std::f32::consts::PI * 2.0
+            {
+                p.push(format!("{key} = {lim:?} is beyond ±2π rad"));
+            }
+        }
+        let pose = &j.default_pose_rad;
+        for (k, v, lim) in [
+            ("hip", pose.hip, j.hip_limits_rad),
+            ("thigh", pose.thigh, j.thigh_limits_rad),
+            ("calf", pose.calf, j.calf_limits_rad),
+        ] {
+            if !(v >= lim[0] && v <= lim[1]) && k != "hip" {
+                p.push(format!(
+                    "joints.default_pose_rad.{k} = {v} is outside its limits {lim:?}"
+                ));
+            }
+        }
+        // Both hip limit ranges (left, and the mirrored right) must contain the default hip.
+        if !(pose.hip >= j.hip_limits_rad[0].max(-j.hip_limits_rad[1])
+            && pose.hip <= j.hip_limits_rad[1].min(-j.hip_limits_rad[0]))
+        {
+            p.push(format!(
+                "joints.default_pose_rad.hip = {} is outside the left or mirrored right hip limits",
+                pose.hip
+            ));
+        }
+        // The wire caps feed-forward torque below 128 N·m; the Aliengo's motors far below that.
+        for (k, v) in [
+            ("hip", j.torque_limit_nm.hip),
+            ("thigh", j.torque_limit_nm.thigh),
+            ("calf", j.torque_limit_nm.calf),
+        ] {
+            p.range(&format!("joints.torque_limit_nm.{k}"), v as f64, 0.0, 60.0);
+        }
+        for (k, v) in [
+            ("hip", j.velocity_limit_radps.hip),
+            ("thigh", j.velocity_limit_radps.thigh),
+            ("calf", j.velocity_limit_radps.calf),
+        ] {
+            p.range(
+                &format!("joints.velocity_limit_radps.{k}"),
+                v as f64,
+                0.1,
+                40.0,
+            );
+        }
+
+        let pc = &self.policy;
+        p.range("policy.action_scale", pc.action_scale as f64, 0.01, 2.0);
+        p.range("policy.kp", pc.kp as f64, 0.0, 200.0);
+        p.range("policy.kd", pc.kd as f64, 0.0, 20.0);
+        p.range("policy.clip_obs", pc.clip_obs as f64, 1.0, 1e4);
+        p.range("policy.clip_actions", pc.clip_actions as f64, 0.1, 1e4);
+        p.range("policy.est_vel_scale", pc.est_vel_scale as f64, 1e-3, 1e3);
+        for (k, v) in pc.obs_scales.command.iter().enumerate() {
+            p.range(&format!("policy.obs_scales.command[{k}]"), *v as f64, 0.0, 100.0);
+        }
+        p.range("policy.obs_scales.ang_vel", pc.obs_scales.ang_vel as f64, 0.0, 100.0);
+        p.range("policy.obs_scales.dof_pos", pc.obs_scales.dof_pos as f64, 0.0, 100.0);
+        p.range("policy.obs_scales.dof_vel", pc.obs_scales.dof_vel as f64, 0.0, 100.0);
+        if pc.model.as_os_str().is_empty() {
+            p.push("policy.model is empty".into());
+        }
+
+        let m = &self.modes;
+        p.range("modes.stand_duration_s", m.stand_duration_s as f64, 0.2, 30.0);
+        p.range("modes.stand_kp", m.stand_kp as f64, 1.0, 200.0);
+        p.range("modes.stand_kd", m.stand_kd as f64, 0.0, 20.0);
+        p.range("modes.sit_duration_s", m.sit_duration_s as f64, 0.2, 30.0);
+        p.range("modes.damping_kd", m.damping_kd as f64, 0.1, 20.0);
+
+        let s = &self.safety;
+        p.range("safety.silence_timeout_ms", s.silence_timeout_ms as f64, 2.0, 1000.0);
+        p.range("safety.max_roll_rad", s.max_roll_rad as f64, 0.05, 3.1);
+        p.range("safety.max_pitch_rad", s.max_pitch_rad as f64, 0.05, 3.1);
+        p.range(
+            "safety.joint_limit_margin_rad",
+            s.joint_limit_margin_rad as f64,
+            0.0,
+            0.5,
+        );
+        p.range("safety.power_limit_w", s.power_limit_w as f64, 10.0, 5000.0);
+        p.range("safety.power_trip_count", s.power_trip_count as f64, 1.0, 10000.0);
+        match button_mask(&s.estop_buttons) {
+            Ok(0) => p.push("safety.estop_buttons is empty: the remote e-stop must exist".into()),
+            Ok(_) => {}
+            Err(e) => p.push(format!("safety.estop_buttons: {e}")),
+        }
+
+        let c = &self.command;
+        p.range("command.max_vx_mps", c.max_vx_mps as f64, 0.0, 3.0);
+        p.range("command.max_vy_mps", c.max_vy_mps as f64, 0.0, 3.0);
+        p.range("command.max_wz_radps", c.max_wz_radps as f64, 0.0, 4.0);
+        p.range("command.docking_max_vx_mps", c.docking_max_vx_mps as f64, 0.0, c.max_vx_mps as f64);
+        p.range("command.docking_max_vy_mps", c.docking_max_vy_mps as f64, 0.0, c.max_vy_mps as f64);
+        p.range(
+            "command.docking_max_wz_radps",
+            c.docking_max_wz_radps as f64,
+            0.0,
+            c.max_wz_radps as f64,
+        );
+        p.range("command.timeout_s", c.timeout_s as f64, 0.05, 60.0);
+        p.range("command.remote_deadband", c.remote_deadband as f64, 0.0, 0.5);
+
+        if self.ipc.instance.is_empty()
+            || !self
+                .ipc
+                .instance
+                .chars()
+                .all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-')
+        {
+            p.push(format!(
+                "ipc.instance = {:?} must be non-empty ASCII letters, digits, '_' or '-'",
+                self.ipc.instance
+            ));
+        }
+
+        let k = &self.link;
+        if k.mode != "peer" && k.mode != "client" {
+            p.push(format!("link.mode = {:?} must be \"peer\" or \"client\"", k.mode));
+        }
+        p.range("link.lease_s", k.lease_s as f64, 0.05, 60.0);
+        p.range("link.publish_rate_hz", k.publish_rate_hz as f64, 1.0, 500.0);
+        p.range("link.calm_window_s", k.calm_window_s as f64, 0.05, 60.0);
+        p.range("link.calm_bound", k.calm_bound as f64, 0.0, 100.0);
+        for (key, v) in [
+            ("link.calm_w_omega", k.calm_w_omega),
+            ("link.calm_w_roll", k.calm_w_roll),
+            ("link.calm_w_pitch", k.calm_w_pitch),
+        ] {
+            p.range(key, v as f64, 0.0, 100.0);
+        }
+        for (key, v) in [
+            ("link.request_key", &k.request_key),
+            ("link.imu_key", &k.imu_key),
+            ("link.velocity_key", &k.velocity_key),
+            ("link.status_key", &k.status_key),
+        ] {
+            if v.is_empty() || v.contains(['*', '$', '?', '#']) || v.starts_with('/') {
+                p.push(format!("{key} = {v:?} is not a plain zenoh key"));
+            }
+        }
+
+        let pl = &self.plant;
+        p.range("plant.physics_rate_hz", pl.physics_rate_hz, 500.0, 20000.0);
+        p.range("plant.tilt_roll_deg", pl.tilt_roll_deg as f64, -60.0, 60.0);
+        p.range("plant.tilt_pitch_deg", pl.tilt_pitch_deg as f64, -60.0, 60.0);
+        p.range("plant.gyro_noise_std_radps", pl.gyro_noise_std_radps as f64, 0.0, 1.0);
+        p.range("plant.viscous_friction_nms", pl.viscous_friction_nms as f64, 0.0, 10.0);
+        p.range("plant.coulomb_friction_nm", pl.coulomb_friction_nm as f64, 0.0, 10.0);
+        for (kk, v) in [
+            ("hip", pl.rotor_inertia_kgm2.hip),
+            ("thigh", pl.rotor_inertia_kgm2.thigh),
+            ("calf", pl.rotor_inertia_kgm2.calf),
+        ] {
+            p.range(&format!("plant.rotor_inertia_kgm2.{kk}"), v as f64, 1e-4, 1.0);
+        }
+        let f = &pl.faults;
+        for (key, v) in [
+            ("plant.faults.loss_probability", f.loss_probability),
+            ("plant.faults.corrupt_crc_probability", f.corrupt_crc_probability),
+            ("plant.faults.truncate_probability", f.truncate_probability),
+            ("plant.faults.nan_probability", f.nan_probability),
+            ("plant.faults.old_firmware_probability", f.old_firmware_probability),
+        ] {
+            p.range(key, v, 0.0, 1.0);
+        }
+        p.range("plant.faults.extra_delay_ms", f.extra_delay_ms, 0.0, 1000.0);
+        p.range("plant.faults.silent_for_ms", f.silent_for_ms, 0.0, 3.6e6);
+        if let Some(a) = f.silent_after_ms {
+            p.range("plant.faults.silent_after_ms", a, 0.0, 3.6e6);
+        }
+        p.finish()
+    }
+}
+
+#[derive(Default)]
+struct Problems(String);
+
+impl Problems {
+    fn push(&mut self, line: String) {
+        let _ = writeln!(self.0, "  - {line}");
+    }
+
+    fn range(&mut self, key: &str, v: f64, lo: f64, hi: f64) {
+        if !(v >= lo && v <= hi) {
+            self.push(format!("{key} = {v} is out of range [{lo}, {hi}]"));
+        }
+    }
+
+    fn finish(self) -> Result<(), String> {
+        if self.0.is_empty() {
+            Ok(())
+        } else {
+            Err(self.0.trim_end().to_owned())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Config, String> {
+        Config::parse(text, Path::new("test.toml")).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn defaults_are_valid() {
+        Config::default().validate().unwrap();
+        assert_eq!(parse("").unwrap(), Config::default());
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_the_file() {
+        let e = parse("[safety]\nsilence_timeout_msec = 20\n").unwrap_err();
+        assert!(e.contains("test.toml"), "{e}");
+        assert!(e.contains("silence_timeout_msec"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_is_named() {
+        let e = parse("[loop]\nrate_hz = \"fast\"\n").unwrap_err();
+        assert!(e.contains("rate_hz"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_values_are_all_reported() {
+        let e = parse("[safety]\nsilence_timeout_ms = 0\n[policy]\nkp = -1\n").unwrap_err();
+        assert!(e.contains("safety.silence_timeout_ms = 0"), "{e}");
+        assert!(e.contains("policy.kp = -1"), "{e}");
+    }
+
+    #[test]
+    fn joint_map_must_be_a_permutation() {
+        let e = parse("[joints]\nsdk_index_of_policy = [0,0,1,2,3,4,5,6,7,8,9,10]\n").unwrap_err();
+        assert!(e.contains("joints.sdk_index_of_policy"), "{e}");
+    }
+
+    #[test]
+    fn right_hips_are_mirrored() {
+        let j = JointsConfig::default();
+        assert_eq!(j.limits_rad(0), [-1.047, 0.873]); // FR hip
+        assert_eq!(j.limits_rad(3), [-0.873, 1.047]); // FL hip
+        assert_eq!(j.limits_rad(11), [-2.775, -0.611]); // RL calf
+    }
+
+    #[test]
+    fn shipped_configs_load() {
+        for f in ["config/aliengo.toml", "config/sim.toml"] {
+            let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(f);
+            let cfg = Config::load(&path).unwrap_or_else(|e| panic!("{e}"));
+            assert!(cfg.resolve(&cfg.policy.model).exists(), "{f}: model path");
+        }
+    }
+}

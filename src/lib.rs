@@ -1,0 +1,8 @@
+//! himha: the quadruped side of UAV–quadruped docking on a Unitree Aliengo.
+//!
+//! The crate is a library (everything testable) plus the `himha` binary. See
+//! `docs/architecture.md` for the flow of one tick and the module boundaries.
+
+pub mod config;
+pub mod plant;
+pub mod robot;

@@ -1,0 +1,312 @@
+//! The robot's side of the UDP protocol around a [`StandPlant`]: answers each valid command
+//! with a state frame, like the Aliengo, and injects the configured faults into the replies.
+//! Runs on its own thread; tests steer it (tilt, held joints, remote buttons, faults) through
+//! [`PlantHandle`].
+
+use std::collections::VecDeque;
+use std::io;
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crate::config::{FaultConfig, PlantConfig};
+use crate::plant::model::{Rng, StandPlant};
+use crate::robot::wire::{
+    LOWSTATE_LEN, LowCmd, LowState, NUM_JOINTS, OLD_FIRMWARE_STATE_LEN, Remote,
+};
+
+/// Longest stretch of physics the plant catches up in one go (after a stall).
+const MAX_CATCH_UP_S: f64 = 0.05;
+
+/// What the plant has seen and done, for tests and the `sim` summary.
+#[derive(Debug, Clone, Default)]
+pub struct PlantStatus {
+    pub q_rad: [f64; NUM_JOINTS],
+    pub dq_radps: [f64; NUM_JOINTS],
+    pub tau_nm: [f64; NUM_JOINTS],
+    pub last_cmd: Option<LowCmd>,
+    pub commands: u64,
+    pub rejected_commands: u64,
+    pub replies: u64,
+    pub dropped: u64,
+    pub corrupted: u64,
+    pub truncated: u64,
+    pub nan_frames: u64,
+    pub old_firmware_frames: u64,
+    pub silenced: u64,
+    pub time_s: f64,
+}
+
+/// What a test may change while the plant runs.
+#[derive(Debug, Clone, Default)]
+struct Control {
+    tilt_deg: Option<(f64, f64)>,
+    hold: Vec<(usize, Option<f64>)>,
+    faults: Option<FaultConfig>,
+    remote: Remote,
+}
+
+struct Shared {
+    stop: AtomicBool,
+    control: Mutex<Control>,
+    status: Mutex<PlantStatus>,
+}
+
+/// A running stub plant.
+pub struct PlantHandle {
+    addr: SocketAddr,
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl PlantHandle {
+    /// Binds `bind` and starts the plant thread.
+    pub fn spawn(cfg: &PlantConfig, bind: SocketAddr) -> io::Result<PlantHandle> {
+        let socket = UdpSocket::bind(bind)?;
+        socket.set_read_timeout(Some(Duration::from_micros(500)))?;
+        let addr = socket.local_addr()?;
+        let shared = Arc::new(Shared {
+            stop: AtomicBool::new(false),
+            control: Mutex::new(Control::default()),
+            status: Mutex::new(PlantStatus::default()),
+        });
+        let mut runner = Runner::new(cfg, socket, Arc::clone(&shared));
+        let thread = std::thread::Builder::new()
+            .name("himha-plant".into())
+            .spawn(move || runner.run())?;
+        Ok(PlantHandle {
+            addr,
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    /// Where the plant listens (the "robot address").
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    pub fn status(&self) -> PlantStatus {
+        self.shared.status.lock().unwrap().clone()
+    }
+
+    pub fn set_tilt_deg(&self, roll_deg: f64, pitch_deg: f64) {
+        self.shared.control.lock().unwrap().tilt_deg = Some((roll_deg, pitch_deg));
+    }
+
+    /// Holds SDK joint `i` at `q_rad` as if by hand (`None` lets go).
+    pub fn hold_joint(&self, i: usize, q_rad: Option<f64>) {
+        self.shared.control.lock().unwrap().hold.push((i, q_rad));
+    }
+
+    pub fn set_faults(&self, faults: FaultConfig) {
+        self.shared.control.lock().unwrap().faults = Some(faults);
+    }
+
+    /// The handheld remote's state carried in every following state frame.
+    pub fn set_remote(&self, remote: Remote) {
+        self.shared.control.lock().unwrap().remote = remote;
+    }
+
+    /// Stops the thread and waits for it.
+    pub fn stop(mut self) {
+        self.stop_inner();
+    }
+
+    fn stop_inner(&mut self) {
+        self.shared.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for PlantHandle {
+    fn drop(&mut self) {
+        self.stop_inner();
+    }
+}
+
+struct Runner {
+    plant: StandPlant,
+    socket: UdpSocket,
+    shared: Arc<Shared>,
+    faults: FaultConfig,
+    remote: Remote,
+    dt_s: f64,
+    rng: Rng,
+    start: Instant,
+    sim_until: Instant,
+    first_cmd_at: Option<Instant>,
+    peer: Option<SocketAddr>,
+    replies_since_burst: u32,
+    burst_left: u32,
+    pending: VecDeque<(Instant, Vec<u8>, SocketAddr)>,
+    status: PlantStatus,
+}
+
+impl Runner {
+    fn new(cfg: &PlantConfig, socket: UdpSocket, shared: Arc<Shared>) -> Runner {
+        let now = Instant::now();
+        Runner {
+            plant: StandPlant::new(cfg),
+            socket,
+            shared,
+            faults: cfg.faults.clone(),
+            remote: Remote::default(),
+            dt_s: 1.0 / cfg.physics_rate_hz,
+            rng: Rng::new(cfg.seed.wrapping_add(17)),
+            start: now,
+            sim_until: now,
+            first_cmd_at: None,
+            peer: None,
+            replies_since_burst: 0,
+            burst_left: 0,
+            pending: VecDeque::new(),
+            status: PlantStatus::default(),
+        }
+    }
+
+    fn run(&mut self) {
+        let mut buf = [0u8; 2048];
+        let mut last_publish = Instant::now();
+        while !self.shared.stop.load(Ordering::Relaxed) {
+            let received = self.socket.recv_from(&mut buf);
+            let now = Instant::now();
+            self.take_control();
+            self.advance_to(now);
+            if let Ok((n, from)) = received {
+                self.on_datagram(&buf[..n], from, now);
+            }
+            self.flush_due(now);
+            if now.duration_since(last_publish) > Duration::from_millis(2) {
+                self.publish();
+                last_publish = now;
+            }
+        }
+        self.publish();
+    }
+
+    fn take_control(&mut self) {
+        let mut c = self.shared.control.lock().unwrap();
+        if let Some((r, p)) = c.tilt_deg.take() {
+            self.plant.set_tilt_deg(r, p);
+        }
+        for (i, q) in c.hold.drain(..) {
+            self.plant.hold_joint(i, q);
+        }
+        if let Some(f) = c.faults.take() {
+            self.faults = f;
+        }
+        self.remote = c.remote;
+    }
+
+    fn advance_to(&mut self, now: Instant) {
+        let behind = now.duration_since(self.sim_until).as_secs_f64();
+        if behind > MAX_CATCH_UP_S {
+            self.sim_until = now - Duration::from_secs_f64(MAX_CATCH_UP_S);
+        }
+        while self.sim_until + Duration::from_secs_f64(self.dt_s) <= now {
+            self.plant.step(self.dt_s);
+            self.sim_until += Duration::from_secs_f64(self.dt_s);
+        }
+    }
+
+    fn on_datagram(&mut self, data: &[u8], from: SocketAddr, now: Instant) {
+        let cmd = match LowCmd::decode(data) {
+            Ok(cmd) => cmd,
+            Err(_) => {
+                self.status.rejected_commands += 1;
+                return;
+            }
+        };
+        self.plant.apply(&cmd);
+        self.status.commands += 1;
+        self.status.last_cmd = Some(cmd);
+        self.peer = Some(from);
+        let first = *self.first_cmd_at.get_or_insert(now);
+        if self.silent(now.duration_since(first)) {
+            self.status.silenced += 1;
+            return;
+        }
+        if self.lose() {
+            self.status.dropped += 1;
+            return;
+        }
+        let tick = now.duration_since(self.start).as_millis() as u32;
+        let mut state: LowState = self.plant.state(tick);
+        state.wireless_remote = self.remote.encode();
+        let mut frame = vec![0u8; LOWSTATE_LEN];
+        let f = &self.faults;
+        let nan = self.rng.uniform() < f.nan_probability;
+        let corrupt = self.rng.uniform() < f.corrupt_crc_probability;
+        let truncate = self.rng.uniform() < f.truncate_probability;
+        let old = self.rng.uniform() < f.old_firmware_probability;
+        if nan {
+            state.motors[4].q_rad = f32::NAN;
+            self.status.nan_frames += 1;
+        }
+        state.encode((&mut frame[..]).try_into().unwrap());
+        if corrupt {
+            frame[LOWSTATE_LEN - 1] ^= 0x5A;
+            self.status.corrupted += 1;
+        }
+        if old {
+            frame.resize(OLD_FIRMWARE_STATE_LEN, 0);
+            self.status.old_firmware_frames += 1;
+        } else if truncate {
+            frame.truncate(LOWSTATE_LEN - 1 - (self.rng.next_u64() % 300) as usize);
+            self.status.truncated += 1;
+        }
+        let due = now + Duration::from_secs_f64(self.faults.extra_delay_ms / 1000.0);
+        self.pending.push_back((due, frame, from));
+    }
+
+    fn silent(&self, since_first: Duration) -> bool {
+        match self.faults.silent_after_ms {
+            Some(after) => {
+                let t_ms = since_first.as_secs_f64() * 1000.0;
+                t_ms >= after && t_ms < after + self.faults.silent_for_ms
+            }
+            None => false,
+        }
+    }
+
+    fn lose(&mut self) -> bool {
+        if self.burst_left > 0 {
+            self.burst_left -= 1;
+            return true;
+        }
+        if self.faults.burst_every > 0 {
+            self.replies_since_burst += 1;
+            if self.replies_since_burst >= self.faults.burst_every {
+                self.replies_since_burst = 0;
+                self.burst_left = self.faults.burst_length.saturating_sub(1);
+                return self.faults.burst_length > 0;
+            }
+        }
+        self.rng.uniform() < self.faults.loss_probability
+    }
+
+    fn flush_due(&mut self, now: Instant) {
+        while let Some((due, _, _)) = self.pending.front() {
+            if *due > now {
+                break;
+            }
+            let (_, frame, to) = self.pending.pop_front().unwrap();
+            if self.socket.send_to(&frame, to).is_ok() {
+                self.status.replies += 1;
+            }
+        }
+    }
+
+    fn publish(&mut self) {
+        self.status.q_rad = self.plant.q_rad();
+        self.status.dq_radps = self.plant.dq_radps();
+        self.status.tau_nm = self.plant.tau_motor_nm();
+        self.status.time_s = self.plant.time_s();
+        *self.shared.status.lock().unwrap() = self.status.clone();
+    }
+}

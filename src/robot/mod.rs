@@ -1,0 +1,5 @@
+//! Everything that touches the Aliengo's low-level protocol.
+
+pub mod joints;
+pub mod udp;
+pub mod wire;
