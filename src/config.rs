@@ -122,6 +122,8 @@ pub struct ObsScales {
 pub struct PolicyConfig {
     /// The ONNX model, relative to this file.
     pub model: PathBuf,
+    /// Steps in the network input (used when the model carries no metadata).
+    pub history_len: usize,
     pub action_scale: f32,
     pub kp: f32,
     pub kd: f32,
@@ -377,6 +379,7 @@ impl Default for PolicyConfig {
     fn default() -> Self {
         PolicyConfig {
             model: PathBuf::from("../policies/himha_test.onnx"),
+            history_len: 6,
             action_scale: 0.5,
             kp: 40.0,
             kd: 2.0,
@@ -552,7 +555,12 @@ impl Config {
         let mut p = Problems::default();
         let l = &self.control_loop;
         p.range("loop.rate_hz", l.rate_hz, 50.0, 2000.0);
-        p.range("loop.policy_decimation", l.policy_decimation as f64, 1.0, 100.0);
+        p.range(
+            "loop.policy_decimation",
+            l.policy_decimation as f64,
+            1.0,
+            100.0,
+        );
         p.range(
             "loop.sched_fifo_priority",
             l.sched_fifo_priority as f64,
@@ -573,9 +581,10 @@ impl Config {
             ("joints.calf_limits_rad", j.calf_limits_rad),
         ] {
             if !(lim[0].is_finite() && lim[1].is_finite() && lim[0] < lim[1]) {
-                p.push(format!("{key} = {lim:?} must be [lower, upper] with lower < upper"));
-            } else if lim[0] < -std::f32::consts::PI * 2.0 || lim[1] > std::f32::consts::PI * 2.0
-            {
+                p.push(format!(
+                    "{key} = {lim:?} must be [lower, upper] with lower < upper"
+                ));
+            } else if lim[0] < -std::f32::consts::PI * 2.0 || lim[1] > std::f32::consts::PI * 2.0 {
                 p.push(format!("{key} = {lim:?} is beyond ±2π rad"));
             }
         }
@@ -622,6 +631,7 @@ impl Config {
         }
 
         let pc = &self.policy;
+        p.range("policy.history_len", pc.history_len as f64, 1.0, 64.0);
         p.range("policy.action_scale", pc.action_scale as f64, 0.01, 2.0);
         p.range("policy.kp", pc.kp as f64, 0.0, 200.0);
         p.range("policy.kd", pc.kd as f64, 0.0, 20.0);
@@ -629,24 +639,54 @@ impl Config {
         p.range("policy.clip_actions", pc.clip_actions as f64, 0.1, 1e4);
         p.range("policy.est_vel_scale", pc.est_vel_scale as f64, 1e-3, 1e3);
         for (k, v) in pc.obs_scales.command.iter().enumerate() {
-            p.range(&format!("policy.obs_scales.command[{k}]"), *v as f64, 0.0, 100.0);
+            p.range(
+                &format!("policy.obs_scales.command[{k}]"),
+                *v as f64,
+                0.0,
+                100.0,
+            );
         }
-        p.range("policy.obs_scales.ang_vel", pc.obs_scales.ang_vel as f64, 0.0, 100.0);
-        p.range("policy.obs_scales.dof_pos", pc.obs_scales.dof_pos as f64, 0.0, 100.0);
-        p.range("policy.obs_scales.dof_vel", pc.obs_scales.dof_vel as f64, 0.0, 100.0);
+        p.range(
+            "policy.obs_scales.ang_vel",
+            pc.obs_scales.ang_vel as f64,
+            0.0,
+            100.0,
+        );
+        p.range(
+            "policy.obs_scales.dof_pos",
+            pc.obs_scales.dof_pos as f64,
+            0.0,
+            100.0,
+        );
+        p.range(
+            "policy.obs_scales.dof_vel",
+            pc.obs_scales.dof_vel as f64,
+            0.0,
+            100.0,
+        );
         if pc.model.as_os_str().is_empty() {
             p.push("policy.model is empty".into());
         }
 
         let m = &self.modes;
-        p.range("modes.stand_duration_s", m.stand_duration_s as f64, 0.2, 30.0);
+        p.range(
+            "modes.stand_duration_s",
+            m.stand_duration_s as f64,
+            0.2,
+            30.0,
+        );
         p.range("modes.stand_kp", m.stand_kp as f64, 1.0, 200.0);
         p.range("modes.stand_kd", m.stand_kd as f64, 0.0, 20.0);
         p.range("modes.sit_duration_s", m.sit_duration_s as f64, 0.2, 30.0);
         p.range("modes.damping_kd", m.damping_kd as f64, 0.1, 20.0);
 
         let s = &self.safety;
-        p.range("safety.silence_timeout_ms", s.silence_timeout_ms as f64, 2.0, 1000.0);
+        p.range(
+            "safety.silence_timeout_ms",
+            s.silence_timeout_ms as f64,
+            2.0,
+            1000.0,
+        );
         p.range("safety.max_roll_rad", s.max_roll_rad as f64, 0.05, 3.1);
         p.range("safety.max_pitch_rad", s.max_pitch_rad as f64, 0.05, 3.1);
         p.range(
@@ -656,7 +696,12 @@ impl Config {
             0.5,
         );
         p.range("safety.power_limit_w", s.power_limit_w as f64, 10.0, 5000.0);
-        p.range("safety.power_trip_count", s.power_trip_count as f64, 1.0, 10000.0);
+        p.range(
+            "safety.power_trip_count",
+            s.power_trip_count as f64,
+            1.0,
+            10000.0,
+        );
         match button_mask(&s.estop_buttons) {
             Ok(0) => p.push("safety.estop_buttons is empty: the remote e-stop must exist".into()),
             Ok(_) => {}
@@ -667,8 +712,18 @@ impl Config {
         p.range("command.max_vx_mps", c.max_vx_mps as f64, 0.0, 3.0);
         p.range("command.max_vy_mps", c.max_vy_mps as f64, 0.0, 3.0);
         p.range("command.max_wz_radps", c.max_wz_radps as f64, 0.0, 4.0);
-        p.range("command.docking_max_vx_mps", c.docking_max_vx_mps as f64, 0.0, c.max_vx_mps as f64);
-        p.range("command.docking_max_vy_mps", c.docking_max_vy_mps as f64, 0.0, c.max_vy_mps as f64);
+        p.range(
+            "command.docking_max_vx_mps",
+            c.docking_max_vx_mps as f64,
+            0.0,
+            c.max_vx_mps as f64,
+        );
+        p.range(
+            "command.docking_max_vy_mps",
+            c.docking_max_vy_mps as f64,
+            0.0,
+            c.max_vy_mps as f64,
+        );
         p.range(
             "command.docking_max_wz_radps",
             c.docking_max_wz_radps as f64,
@@ -676,7 +731,12 @@ impl Config {
             c.max_wz_radps as f64,
         );
         p.range("command.timeout_s", c.timeout_s as f64, 0.05, 60.0);
-        p.range("command.remote_deadband", c.remote_deadband as f64, 0.0, 0.5);
+        p.range(
+            "command.remote_deadband",
+            c.remote_deadband as f64,
+            0.0,
+            0.5,
+        );
 
         if self.ipc.instance.is_empty()
             || !self
@@ -693,7 +753,10 @@ impl Config {
 
         let k = &self.link;
         if k.mode != "peer" && k.mode != "client" {
-            p.push(format!("link.mode = {:?} must be \"peer\" or \"client\"", k.mode));
+            p.push(format!(
+                "link.mode = {:?} must be \"peer\" or \"client\"",
+                k.mode
+            ));
         }
         p.range("link.lease_s", k.lease_s as f64, 0.05, 60.0);
         p.range("link.publish_rate_hz", k.publish_rate_hz as f64, 1.0, 500.0);
@@ -720,24 +783,55 @@ impl Config {
         let pl = &self.plant;
         p.range("plant.physics_rate_hz", pl.physics_rate_hz, 500.0, 20000.0);
         p.range("plant.tilt_roll_deg", pl.tilt_roll_deg as f64, -60.0, 60.0);
-        p.range("plant.tilt_pitch_deg", pl.tilt_pitch_deg as f64, -60.0, 60.0);
-        p.range("plant.gyro_noise_std_radps", pl.gyro_noise_std_radps as f64, 0.0, 1.0);
-        p.range("plant.viscous_friction_nms", pl.viscous_friction_nms as f64, 0.0, 10.0);
-        p.range("plant.coulomb_friction_nm", pl.coulomb_friction_nm as f64, 0.0, 10.0);
+        p.range(
+            "plant.tilt_pitch_deg",
+            pl.tilt_pitch_deg as f64,
+            -60.0,
+            60.0,
+        );
+        p.range(
+            "plant.gyro_noise_std_radps",
+            pl.gyro_noise_std_radps as f64,
+            0.0,
+            1.0,
+        );
+        p.range(
+            "plant.viscous_friction_nms",
+            pl.viscous_friction_nms as f64,
+            0.0,
+            10.0,
+        );
+        p.range(
+            "plant.coulomb_friction_nm",
+            pl.coulomb_friction_nm as f64,
+            0.0,
+            10.0,
+        );
         for (kk, v) in [
             ("hip", pl.rotor_inertia_kgm2.hip),
             ("thigh", pl.rotor_inertia_kgm2.thigh),
             ("calf", pl.rotor_inertia_kgm2.calf),
         ] {
-            p.range(&format!("plant.rotor_inertia_kgm2.{kk}"), v as f64, 1e-4, 1.0);
+            p.range(
+                &format!("plant.rotor_inertia_kgm2.{kk}"),
+                v as f64,
+                1e-4,
+                1.0,
+            );
         }
         let f = &pl.faults;
         for (key, v) in [
             ("plant.faults.loss_probability", f.loss_probability),
-            ("plant.faults.corrupt_crc_probability", f.corrupt_crc_probability),
+            (
+                "plant.faults.corrupt_crc_probability",
+                f.corrupt_crc_probability,
+            ),
             ("plant.faults.truncate_probability", f.truncate_probability),
             ("plant.faults.nan_probability", f.nan_probability),
-            ("plant.faults.old_firmware_probability", f.old_firmware_probability),
+            (
+                "plant.faults.old_firmware_probability",
+                f.old_firmware_probability,
+            ),
         ] {
             p.range(key, v, 0.0, 1.0);
         }
