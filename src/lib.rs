@@ -4,5 +4,9 @@
 //! `docs/architecture.md` for the flow of one tick and the module boundaries.
 
 pub mod config;
+pub mod control;
+pub mod ipc;
 pub mod plant;
+pub mod policy;
+pub mod replay;
 pub mod robot;

@@ -31,7 +31,10 @@ fn default_command_is_byte_exact() {
     let mut out = [0u8; LOWCMD_LEN];
     LowCmd::default().encode(&mut out).unwrap();
     assert_eq!(out.to_vec(), vector("lowcmd_default_610.bin"));
-    assert_eq!(u32::from_le_bytes(out[606..].try_into().unwrap()), 0x1359_692F);
+    assert_eq!(
+        u32::from_le_bytes(out[606..].try_into().unwrap()),
+        0x1359_692F
+    );
 }
 
 #[test]
@@ -73,9 +76,15 @@ fn example_state_decodes_to_its_json() {
         hex(&meta["crc"])
     );
     let imu = &meta["imu"];
-    assert_eq!(st.imu.quaternion_wxyz.to_vec(), f32s(&imu["quaternion_wxyz"]));
+    assert_eq!(
+        st.imu.quaternion_wxyz.to_vec(),
+        f32s(&imu["quaternion_wxyz"])
+    );
     assert_eq!(st.imu.gyroscope_radps.to_vec(), f32s(&imu["gyroscope"]));
-    assert_eq!(st.imu.accelerometer_mps2.to_vec(), f32s(&imu["accelerometer"]));
+    assert_eq!(
+        st.imu.accelerometer_mps2.to_vec(),
+        f32s(&imu["accelerometer"])
+    );
     assert_eq!(st.imu.rpy_rad.to_vec(), f32s(&imu["rpy"]));
     let q = f32s(&meta["motor_q_sdk_order"]);
     let dq = f32s(&meta["motor_dq_sdk_order"]);

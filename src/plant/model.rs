@@ -186,7 +186,8 @@ impl StandPlant {
         let thigh_com = thigh_at + r_thigh * mirror(THIGH_COM_M);
         let calf_com = knee_at + r_calf * mirror(CALF_COM_M);
         let weight = |m: f64| g_body * m;
-        let moment = |about: &Vector3<f64>, at: &Vector3<f64>, m: f64| (at - about).cross(&weight(m));
+        let moment =
+            |about: &Vector3<f64>, at: &Vector3<f64>, m: f64| (at - about).cross(&weight(m));
 
         let x_axis = r_hip * Vector3::x();
         let y_axis = r_thigh * Vector3::y();
@@ -303,7 +304,11 @@ mod tests {
                 let i = leg * 3 + k;
                 let at_stop = p.q_rad[i] > END_STOPS_RAD[k][1] - 0.05;
                 assert!(p.dq_radps[i].abs() < 1e-2, "joint {i} still moving");
-                assert!(at_stop || tau_g[k].abs() < 0.05, "joint {i}: gravity {}", tau_g[k]);
+                assert!(
+                    at_stop || tau_g[k].abs() < 0.05,
+                    "joint {i}: gravity {}",
+                    tau_g[k]
+                );
             }
             // Mirror symmetry: left and right legs hang as mirror images.
         }
@@ -342,6 +347,8 @@ mod tests {
         let [w, x, y, z] = st.imu.quaternion_wxyz.map(|v| v as f64);
         let gx = 2.0 * (w * y - x * z);
         assert!((gx - 15f64.to_radians().sin()).abs() < 1e-5, "gx {gx}");
-        assert!((st.imu.accelerometer_mps2[2] as f64 - 9.81 * 15f64.to_radians().cos()).abs() < 1e-4);
+        assert!(
+            (st.imu.accelerometer_mps2[2] as f64 - 9.81 * 15f64.to_radians().cos()).abs() < 1e-4
+        );
     }
 }

@@ -82,7 +82,9 @@ impl JointMap {
     }
 
     pub fn to_sdk<T: Copy>(&self, policy: &Policy<T>) -> Sdk<T> {
-        Sdk(std::array::from_fn(|s| policy.0[self.policy_index_of_sdk[s]]))
+        Sdk(std::array::from_fn(|s| {
+            policy.0[self.policy_index_of_sdk[s]]
+        }))
     }
 
     /// The joint names in policy order that this map implies.

@@ -575,7 +575,10 @@ mod tests {
         assert_eq!(to_fixed(-5.0, KP_SCALE, 0.0), 0);
         // Truncation toward zero, as the SDK does.
         assert_eq!(to_fixed(1.0 / 512.0 * 3.0, TAU_SCALE, -TAU_WIRE_MAX_NM), 1);
-        assert_eq!(to_fixed(-1.0 / 512.0 * 3.0, TAU_SCALE, -TAU_WIRE_MAX_NM), -1);
+        assert_eq!(
+            to_fixed(-1.0 / 512.0 * 3.0, TAU_SCALE, -TAU_WIRE_MAX_NM),
+            -1
+        );
     }
 
     #[test]

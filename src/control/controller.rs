@@ -1,0 +1,629 @@
+//! The mode state machine and everything between a decoded state and an approved command:
+//! plain data in, plain data out. The loop owns the clock and the I/O; this owns the decisions.
+//!
+//! ```text
+//!  Passive --stand--> StandUp --walk--> Locomotion <--dock on/off--> Docking
+//!     ^                  |  ^               |                          |
+//!     |                  |  +----stand------+--------------------------+ (hold default pose)
+//!     |                  +---------sit--------> SitDown --done--> Damping --stand--> StandUp
+//!  any mode --damp or trip--> Damping (latched until clear)
+//! ```
+
+use std::fmt;
+
+use crate::config::{Config, PdMode};
+use crate::control::pd::{JointLimits, pd_torques};
+use crate::control::policy_step::{InferError, PolicyEngine, PolicyRunner};
+pub use crate::control::supervisor::ClearRefusal;
+use crate::control::supervisor::{SafeCmd, Supervisor, Trip, TripCause};
+use crate::ipc::types::{LocoState, MAX_OBS};
+use crate::policy::contract::PolicyContract;
+use crate::policy::observation::ObsInput;
+use crate::robot::joints::Sdk;
+use crate::robot::wire::{LowCmd, LowState, MODE_SERVO, MotorCmd, NUM_JOINTS, Remote};
+
+/// The service's modes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Mode {
+    /// Start-up: zero torque, nothing moves.
+    Passive = 0,
+    /// Ramp from the measured pose to the default pose with stiff motor-side gains, then hold.
+    StandUp = 1,
+    /// The policy walks, D = 0.
+    Locomotion = 2,
+    /// The policy levels the trunk for a landing, D = 1, docking speed limits.
+    Docking = 3,
+    /// Ramp to the sitting pose, then Damping.
+    SitDown = 4,
+    /// Legs fold softly: Kp = 0, Kd > 0.
+    Damping = 5,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Passive => "Passive",
+            Mode::StandUp => "StandUp",
+            Mode::Locomotion => "Locomotion",
+            Mode::Docking => "Docking",
+            Mode::SitDown => "SitDown",
+            Mode::Damping => "Damping",
+        }
+    }
+
+    pub fn from_u8(v: u8) -> Option<Mode> {
+        Some(match v {
+            0 => Mode::Passive,
+            1 => Mode::StandUp,
+            2 => Mode::Locomotion,
+            3 => Mode::Docking,
+            4 => Mode::SitDown,
+            5 => Mode::Damping,
+            _ => return None,
+        })
+    }
+
+    /// Modes that drive the joints (the supervisor's checks apply).
+    pub fn moves(self) -> bool {
+        matches!(
+            self,
+            Mode::StandUp | Mode::Locomotion | Mode::Docking | Mode::SitDown
+        )
+    }
+}
+
+impl fmt::Display for Mode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// What can be asked of the service.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Request {
+    Status,
+    Stand,
+    /// Velocity command, valid for `hold_s`.
+    Walk {
+        vx_mps: f32,
+        vy_mps: f32,
+        wz_radps: f32,
+        hold_s: f32,
+    },
+    /// Docking on, with a lease that must be refreshed before it runs out.
+    DockOn {
+        lease_s: f32,
+    },
+    DockOff,
+    Sit,
+    /// The software e-stop.
+    Damp,
+    Clear,
+}
+
+impl Request {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Request::Status => "status",
+            Request::Stand => "stand",
+            Request::Walk { .. } => "walk",
+            Request::DockOn { .. } => "dock on",
+            Request::DockOff => "dock off",
+            Request::Sit => "sit",
+            Request::Damp => "damp",
+            Request::Clear => "clear",
+        }
+    }
+}
+
+/// Why a request was refused.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Refusal {
+    /// Not an allowed edge from this mode.
+    NotFrom(Mode),
+    /// Stand-up has not reached the default pose yet.
+    StandNotDone,
+    /// No state from the robot yet.
+    NoState,
+    /// A trip is latched: clear it first.
+    Latched(TripCause),
+    /// `clear` while the cause persists.
+    CauseRemains(ClearRefusal),
+}
+
+impl fmt::Display for Refusal {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Refusal::NotFrom(m) => write!(f, "not allowed in mode {m}"),
+            Refusal::StandNotDone => write!(f, "stand-up has not reached the default pose yet"),
+            Refusal::NoState => write!(f, "no state from the robot yet"),
+            Refusal::Latched(c) => write!(
+                f,
+                "safety trip '{}' is latched: check the robot, then `himha clear`",
+                c.name()
+            ),
+            Refusal::CauseRemains(r) => write!(f, "cannot clear: {r}"),
+        }
+    }
+}
+
+/// The answer to a request: the mode after it, and a refusal if there was one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reply {
+    pub request: Request,
+    pub mode: Mode,
+    pub refused: Option<Refusal>,
+}
+
+impl fmt::Display for Reply {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match &self.refused {
+            None => write!(f, "{}: mode {}", self.request.name(), self.mode),
+            Some(r) => write!(
+                f,
+                "{} refused: {r} (mode {})",
+                self.request.name(),
+                self.mode
+            ),
+        }
+    }
+}
+
+/// What the loop knows about the robot this tick.
+#[derive(Debug, Clone, Copy)]
+pub struct TickInput<'a> {
+    /// The newest valid state (possibly old), if any ever arrived.
+    pub state: Option<&'a LowState>,
+    /// Seconds since that state arrived.
+    pub state_age_s: f32,
+}
+
+/// A linear ramp of joint targets over a number of ticks.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct Ramp {
+    from: Sdk<f32>,
+    to: Sdk<f32>,
+    ticks: u64,
+}
+
+impl Ramp {
+    fn at(&self, tick: u64) -> Sdk<f32> {
+        let s = (tick as f32 / self.ticks.max(1) as f32).min(1.0);
+        // Smoothstep: zero velocity at both ends.
+        let s = s * s * (3.0 - 2.0 * s);
+        Sdk(std::array::from_fn(|i| {
+            self.from.0[i] + (self.to.0[i] - self.from.0[i]) * s
+        }))
+    }
+}
+
+/// The whole decision-making of one tick.
+pub struct Controller<E> {
+    tick: u64,
+    mode: Mode,
+    mode_ticks: u64,
+    rate_hz: f32,
+    decimation: u64,
+    pd: PdMode,
+    kp: f32,
+    kd: f32,
+    stand_kp: f32,
+    stand_kd: f32,
+    stand_ticks: u64,
+    sit_ticks: u64,
+    default_pose: Sdk<f32>,
+    sit_pose: Sdk<f32>,
+    limits: JointLimits,
+    ramp: Ramp,
+    supervisor: Supervisor,
+    policy: PolicyRunner<E>,
+    policy_ran: bool,
+    /// CLI / link velocity command and the tick it lapses.
+    velocity: [f32; 3],
+    velocity_until: u64,
+    command: [f32; 3],
+    remote_active: bool,
+    max_vel: [f32; 3],
+    docking_max_vel: [f32; 3],
+    max_hold_ticks: u64,
+    remote_enabled: bool,
+    remote_deadband: f32,
+    lease_until: u64,
+    q_target: Sdk<f32>,
+    tau_cmd: Sdk<f32>,
+    proposal: LowCmd,
+}
+
+impl<E: PolicyEngine> Controller<E> {
+    pub fn new(cfg: &Config, engine: E, contract: PolicyContract) -> Controller<E> {
+        let rate_hz = cfg.control_loop.rate_hz as f32;
+        let ticks = |s: f32| (s * rate_hz).round().max(1.0) as u64;
+        let c = &cfg.command;
+        let default_pose = Sdk(cfg.joints.default_pose_rad.sdk_array());
+        Controller {
+            tick: 0,
+            mode: Mode::Passive,
+            mode_ticks: 0,
+            rate_hz,
+            decimation: cfg.control_loop.policy_decimation as u64,
+            pd: cfg.policy.pd,
+            kp: contract.kp,
+            kd: contract.kd,
+            stand_kp: cfg.modes.stand_kp,
+            stand_kd: cfg.modes.stand_kd,
+            stand_ticks: ticks(cfg.modes.stand_duration_s),
+            sit_ticks: ticks(cfg.modes.sit_duration_s),
+            default_pose,
+            sit_pose: Sdk(cfg.modes.sit_pose_rad.sdk_array()),
+            limits: JointLimits::from_config(&cfg.joints),
+            ramp: Ramp::default(),
+            supervisor: Supervisor::new(cfg),
+            policy: PolicyRunner::new(engine, contract, cfg),
+            policy_ran: false,
+            velocity: [0.0; 3],
+            velocity_until: 0,
+            command: [0.0; 3],
+            remote_active: false,
+            max_vel: [c.max_vx_mps, c.max_vy_mps, c.max_wz_radps],
+            docking_max_vel: [
+                c.docking_max_vx_mps,
+                c.docking_max_vy_mps,
+                c.docking_max_wz_radps,
+            ],
+            max_hold_ticks: ticks(60.0),
+            remote_enabled: c.remote_enabled,
+            remote_deadband: c.remote_deadband,
+            lease_until: 0,
+            q_target: default_pose,
+            tau_cmd: Sdk::default(),
+            proposal: LowCmd::default(),
+        }
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    pub fn tick_count(&self) -> u64 {
+        self.tick
+    }
+
+    pub fn supervisor(&self) -> &Supervisor {
+        &self.supervisor
+    }
+
+    pub fn policy(&self) -> &PolicyRunner<E> {
+        &self.policy
+    }
+
+    fn ramp_done(&self) -> bool {
+        self.mode_ticks >= self.ramp.ticks
+    }
+
+    fn lease_valid(&self) -> bool {
+        self.tick < self.lease_until
+    }
+
+    fn enter(&mut self, mode: Mode) {
+        self.mode = mode;
+        self.mode_ticks = 0;
+    }
+
+    fn ticks_of(&self, s: f32) -> u64 {
+        ((s.max(0.0) * self.rate_hz).round() as u64).min(self.max_hold_ticks)
+    }
+
+    /// Handles one request; the answer says what happened or why not.
+    pub fn request(&mut self, req: Request, input: &TickInput) -> Reply {
+        let refused = self.handle(req, input).err();
+        Reply {
+            request: req,
+            mode: self.mode,
+            refused,
+        }
+    }
+
+    fn handle(&mut self, req: Request, input: &TickInput) -> Result<(), Refusal> {
+        let latched = self.supervisor.latched().map(|t| t.cause);
+        match req {
+            Request::Status => Ok(()),
+            Request::Damp => {
+                self.supervisor.trip(Trip {
+                    cause: TripCause::CliEstop,
+                    tick: self.tick,
+                    joint: 255,
+                    value: 0.0,
+                });
+                self.enter(Mode::Damping);
+                Ok(())
+            }
+            Request::Clear => self
+                .supervisor
+                .clear(input.state, input.state_age_s)
+                .map_err(Refusal::CauseRemains),
+            _ if latched.is_some() => Err(Refusal::Latched(latched.unwrap())),
+            Request::Stand => {
+                let Some(st) = input.state else {
+                    return Err(Refusal::NoState);
+                };
+                match self.mode {
+                    Mode::Passive | Mode::Damping => {
+                        self.ramp = Ramp {
+                            from: measured_q(st),
+                            to: self.default_pose,
+                            ticks: self.stand_ticks,
+                        };
+                        self.enter(Mode::StandUp);
+                        Ok(())
+                    }
+                    // From walking: back to a still stand at the default pose.
+                    Mode::Locomotion | Mode::Docking => {
+                        self.ramp = Ramp {
+                            from: self.q_target,
+                            to: self.default_pose,
+                            ticks: self.stand_ticks / 4,
+                        };
+                        self.enter(Mode::StandUp);
+                        Ok(())
+                    }
+                    Mode::StandUp => Ok(()),
+                    m => Err(Refusal::NotFrom(m)),
+                }
+            }
+            Request::Walk {
+                vx_mps,
+                vy_mps,
+                wz_radps,
+                hold_s,
+            } => {
+                match self.mode {
+                    Mode::StandUp if !self.ramp_done() => return Err(Refusal::StandNotDone),
+                    Mode::StandUp => {
+                        self.policy.reset();
+                        self.enter(Mode::Locomotion);
+                    }
+                    Mode::Locomotion | Mode::Docking => {}
+                    m => return Err(Refusal::NotFrom(m)),
+                }
+                self.velocity = finite_or_zero([vx_mps, vy_mps, wz_radps]);
+                self.velocity_until = self.tick + self.ticks_of(hold_s);
+                Ok(())
+            }
+            Request::DockOn { lease_s } => {
+                match self.mode {
+                    Mode::StandUp if !self.ramp_done() => return Err(Refusal::StandNotDone),
+                    Mode::StandUp => {
+                        self.policy.reset();
+                        self.enter(Mode::Docking);
+                    }
+                    Mode::Locomotion => self.enter(Mode::Docking),
+                    Mode::Docking => {}
+                    m => return Err(Refusal::NotFrom(m)),
+                }
+                self.lease_until = self.tick + self.ticks_of(lease_s);
+                Ok(())
+            }
+            Request::DockOff => match self.mode {
+                Mode::Docking => {
+                    self.lease_until = self.tick;
+                    self.enter(Mode::Locomotion);
+                    Ok(())
+                }
+                // Idempotent: a UAV repeats "off" until it sees it.
+                Mode::Locomotion | Mode::StandUp | Mode::Passive => Ok(()),
+                m => Err(Refusal::NotFrom(m)),
+            },
+            Request::Sit => {
+                let Some(st) = input.state else {
+                    return Err(Refusal::NoState);
+                };
+                match self.mode {
+                    Mode::StandUp | Mode::Locomotion | Mode::Docking => {
+                        let from = if self.mode == Mode::StandUp {
+                            measured_q(st)
+                        } else {
+                            self.q_target
+                        };
+                        self.ramp = Ramp {
+                            from,
+                            to: self.sit_pose,
+                            ticks: self.sit_ticks,
+                        };
+                        self.enter(Mode::SitDown);
+                        Ok(())
+                    }
+                    Mode::SitDown => Ok(()),
+                    m => Err(Refusal::NotFrom(m)),
+                }
+            }
+        }
+    }
+
+    /// One tick: supervise, step the mode, approve the frame.
+    pub fn tick(&mut self, input: &TickInput) -> SafeCmd {
+        self.policy_ran = false;
+        self.supervisor
+            .check(self.tick, self.mode.moves(), input.state, input.state_age_s);
+        if self.supervisor.latched().is_some() && self.mode != Mode::Damping {
+            self.enter(Mode::Damping);
+        }
+        self.proposal = LowCmd::default();
+        if let Some(st) = input.state {
+            self.step_mode(st);
+        }
+        let safe = self.supervisor.approve(self.tick, &self.proposal);
+        if self.supervisor.latched().is_some() && self.mode != Mode::Damping {
+            self.enter(Mode::Damping);
+        }
+        self.tick += 1;
+        self.mode_ticks += 1;
+        safe
+    }
+
+    fn step_mode(&mut self, st: &LowState) {
+        match self.mode {
+            Mode::Passive => {}
+            Mode::Damping => self.proposal = *self.supervisor.damping().frame(),
+            Mode::StandUp | Mode::SitDown => {
+                self.q_target = self.ramp.at(self.mode_ticks);
+                self.motor_pd(self.stand_kp, self.stand_kd);
+                if self.mode == Mode::SitDown && self.ramp_done() {
+                    self.enter(Mode::Damping);
+                }
+            }
+            Mode::Locomotion | Mode::Docking => {
+                self.update_command(st);
+                if self.mode_ticks.is_multiple_of(self.decimation) || !self.policy_ran_once() {
+                    self.run_policy(st);
+                }
+                match self.pd {
+                    PdMode::Host => {
+                        let tau = pd_torques(
+                            &self.q_target,
+                            &measured_q(st),
+                            &measured_dq(st),
+                            self.kp,
+                            self.kd,
+                            &self.limits,
+                        );
+                        self.tau_cmd = tau;
+                        for i in 0..NUM_JOINTS {
+                            self.proposal.motors[i] = MotorCmd::torque(tau.0[i]);
+                        }
+                    }
+                    PdMode::Motor => self.motor_pd(self.kp, self.kd),
+                }
+            }
+        }
+    }
+
+    fn policy_ran_once(&self) -> bool {
+        self.policy.last().steps > 0
+    }
+
+    fn motor_pd(&mut self, kp: f32, kd: f32) {
+        self.tau_cmd = Sdk::default();
+        for i in 0..NUM_JOINTS {
+            self.proposal.motors[i] = MotorCmd {
+                mode: MODE_SERVO,
+                q_rad: self.q_target.0[i],
+                dq_radps: 0.0,
+                tau_nm: 0.0,
+                kp,
+                kd,
+                reserve: [0; 3],
+            };
+        }
+    }
+
+    fn run_policy(&mut self, st: &LowState) {
+        let input = ObsInput {
+            quaternion_wxyz: st.imu.quaternion_wxyz,
+            gyroscope_radps: st.imu.gyroscope_radps,
+            q_rad: measured_q(st),
+            dq_radps: measured_dq(st),
+        };
+        let docking = self.mode == Mode::Docking;
+        match self.policy.step(&input, self.command, docking) {
+            Ok(out) => {
+                self.q_target = out.q_target;
+                self.policy_ran = true;
+            }
+            Err(e) => {
+                self.supervisor.trip(Trip {
+                    cause: TripCause::NonFinite,
+                    tick: self.tick,
+                    joint: 255,
+                    value: match e {
+                        InferError::Runtime => 0.0,
+                        InferError::NonFinite => f32::NAN,
+                    },
+                });
+                self.proposal = *self.supervisor.damping().frame();
+            }
+        }
+    }
+
+    /// The velocity command in force: the remote's sticks while deflected, else the latest
+    /// request until it lapses; limited by the mode; zero on an expired docking lease.
+    fn update_command(&mut self, st: &LowState) {
+        let limits = if self.mode == Mode::Docking {
+            self.docking_max_vel
+        } else {
+            self.max_vel
+        };
+        let remote = Remote::decode(&st.wireless_remote);
+        let sticks = finite_or_zero([remote.ly, -remote.lx, -remote.rx]);
+        self.remote_active =
+            self.remote_enabled && sticks.iter().any(|s| s.abs() > self.remote_deadband);
+        let raw = if self.remote_active {
+            std::array::from_fn(|k| sticks[k].clamp(-1.0, 1.0) * limits[k])
+        } else if self.tick < self.velocity_until {
+            self.velocity
+        } else {
+            [0.0; 3]
+        };
+        self.command = std::array::from_fn(|k| raw[k].clamp(-limits[k], limits[k]));
+        if self.mode == Mode::Docking && !self.lease_valid() {
+            self.command = [0.0; 3];
+        }
+    }
+
+    /// Fills the IPC snapshot of this tick (the loop adds timing and link counters).
+    pub fn snapshot(&self, input: &TickInput, out: &mut LocoState) {
+        out.tick = self.tick.saturating_sub(1);
+        out.mode = self.mode as u8;
+        out.docking = (self.mode == Mode::Docking) as u8;
+        out.lease_valid = (self.mode == Mode::Docking && self.lease_valid()) as u8;
+        out.lease_expired = (self.mode == Mode::Docking && !self.lease_valid()) as u8;
+        out.ramp_done =
+            (matches!(self.mode, Mode::StandUp | Mode::SitDown) && self.ramp_done()) as u8;
+        let trip = self.supervisor.latched();
+        out.trip_cause = trip.map_or(0, |t| t.cause as u8);
+        out.trip_joint = trip.map_or(255, |t| t.joint);
+        out.trip_value = trip.map_or(0.0, |t| t.value);
+        out.trips = self.supervisor.trips();
+        out.dry_run = self.supervisor.dry_run() as u8;
+        out.state_age_s = input.state_age_s;
+        out.policy_ran = self.policy_ran as u8;
+        out.remote_active = self.remote_active as u8;
+        out.command = self.command;
+        let last = self.policy.last();
+        out.est_vel_mps = last.est_vel_mps;
+        out.actions = last.actions.0;
+        out.policy_steps = last.steps;
+        out.q_target_rad = self.q_target.0;
+        out.tau_cmd_nm = self.tau_cmd.0;
+        out.power_w = self.supervisor.power_w();
+        let obs = self.policy.obs_history();
+        let n = obs.len().min(MAX_OBS);
+        out.obs[..n].copy_from_slice(&obs[..n]);
+        out.obs_len = n as u32;
+        if let Some(st) = input.state {
+            out.robot_tick = st.tick;
+            out.quaternion_wxyz = st.imu.quaternion_wxyz;
+            out.gyroscope_radps = st.imu.gyroscope_radps;
+            out.accelerometer_mps2 = st.imu.accelerometer_mps2;
+            out.rpy_rad = st.imu.rpy_rad;
+            for i in 0..NUM_JOINTS {
+                out.q_rad[i] = st.motors[i].q_rad;
+                out.dq_radps[i] = st.motors[i].dq_radps;
+                out.tau_est_nm[i] = st.motors[i].tau_est_nm;
+            }
+            out.foot_force = st.foot_force;
+        }
+    }
+}
+
+fn measured_q(st: &LowState) -> Sdk<f32> {
+    Sdk(std::array::from_fn(|i| st.motors[i].q_rad))
+}
+
+fn measured_dq(st: &LowState) -> Sdk<f32> {
+    Sdk(std::array::from_fn(|i| st.motors[i].dq_radps))
+}
+
+fn finite_or_zero(v: [f32; 3]) -> [f32; 3] {
+    v.map(|x| if x.is_finite() { x } else { 0.0 })
+}

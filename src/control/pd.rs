@@ -1,0 +1,115 @@
+//! From the network's actions to joint targets and torques (the Aliengo task):
+//! `q_target = q_default + action_scale · action`, clamped to the joint limits, then either
+//! host-side PD `tau = Kp (q_target − q) − Kd dq` clamped to the torque limits, or targets and
+//! gains handed to the motor drivers.
+
+use crate::config::JointsConfig;
+use crate::robot::joints::{JointMap, Policy, Sdk};
+use crate::robot::wire::NUM_JOINTS;
+
+/// Per-joint limits in SDK order, precomputed from the configuration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointLimits {
+    pub q_min_rad: Sdk<f32>,
+    pub q_max_rad: Sdk<f32>,
+    pub tau_max_nm: Sdk<f32>,
+    pub dq_max_radps: Sdk<f32>,
+}
+
+impl JointLimits {
+    pub fn from_config(j: &JointsConfig) -> JointLimits {
+        JointLimits {
+            q_min_rad: Sdk(std::array::from_fn(|i| j.limits_rad(i)[0])),
+            q_max_rad: Sdk(std::array::from_fn(|i| j.limits_rad(i)[1])),
+            tau_max_nm: Sdk(j.torque_limit_nm.sdk_array()),
+            dq_max_radps: Sdk(j.velocity_limit_radps.sdk_array()),
+        }
+    }
+
+    pub fn clamp_q(&self, q: &Sdk<f32>) -> Sdk<f32> {
+        Sdk(std::array::from_fn(|i| {
+            q.0[i].clamp(self.q_min_rad.0[i], self.q_max_rad.0[i])
+        }))
+    }
+
+    pub fn clamp_tau(&self, tau: &Sdk<f32>) -> Sdk<f32> {
+        Sdk(std::array::from_fn(|i| {
+            tau.0[i].clamp(-self.tau_max_nm.0[i], self.tau_max_nm.0[i])
+        }))
+    }
+}
+
+/// Joint targets (SDK order) for a clipped action (policy order).
+pub fn targets_from_actions(
+    actions: &Policy<f32>,
+    default_pose: &Policy<f32>,
+    action_scale: f32,
+    map: &JointMap,
+    limits: &JointLimits,
+) -> Sdk<f32> {
+    let q: Policy<f32> = Policy(std::array::from_fn(|j| {
+        default_pose.0[j] + action_scale * actions.0[j]
+    }));
+    limits.clamp_q(&map.to_sdk(&q))
+}
+
+/// Host-side PD torques (SDK order), clamped to the torque limits.
+pub fn pd_torques(
+    q_target: &Sdk<f32>,
+    q: &Sdk<f32>,
+    dq: &Sdk<f32>,
+    kp: f32,
+    kd: f32,
+    limits: &JointLimits,
+) -> Sdk<f32> {
+    let tau: [f32; NUM_JOINTS] =
+        std::array::from_fn(|i| kp * (q_target.0[i] - q.0[i]) - kd * dq.0[i]);
+    limits.clamp_tau(&Sdk(tau))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn action_maps_through_the_permutation_and_the_limits() {
+        let j = JointsConfig::default();
+        let limits = JointLimits::from_config(&j);
+        let map = JointMap::default();
+        let default = map.to_policy(&Sdk(j.default_pose_rad.sdk_array()));
+        let mut a = Policy([0.0; 12]);
+        a.0[1] = 0.4; // FL thigh in policy order
+        a.0[5] = -100.0; // FR calf, far beyond its limit
+        let q = targets_from_actions(&a, &default, 0.5, &map, &limits);
+        assert!(
+            (q.0[4] - 1.0).abs() < 1e-6,
+            "FL thigh is SDK index 4: {:?}",
+            q.0
+        );
+        assert_eq!(q.0[2], -2.775, "FR calf clamped to its lower limit");
+        assert_eq!(q.0[1], 0.8);
+    }
+
+    #[test]
+    fn pd_is_clamped_to_torque_limits() {
+        let limits = JointLimits::from_config(&JointsConfig::default());
+        let tau = pd_torques(
+            &Sdk([1.0; 12]),
+            &Sdk([0.0; 12]),
+            &Sdk([0.5; 12]),
+            40.0,
+            2.0,
+            &limits,
+        );
+        assert_eq!(tau.0[0], 35.278);
+        let tau = pd_torques(
+            &Sdk([0.1; 12]),
+            &Sdk([0.0; 12]),
+            &Sdk([0.5; 12]),
+            40.0,
+            2.0,
+            &limits,
+        );
+        assert!((tau.0[0] - 3.0).abs() < 1e-5);
+    }
+}

@@ -1,0 +1,215 @@
+//! The real-time loop: absolute deadlines, newest state in, one approved frame out, a snapshot
+//! handed to the IPC thread. Nothing here allocates, locks or logs after start-up; the only
+//! system calls are the socket, the clock and the sleep.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use crate::control::controller::{Controller, Reply, Request, TickInput};
+use crate::control::signals;
+use crate::ipc::ring::{Consumer, Producer};
+use crate::ipc::types::LocoState;
+use crate::policy::PolicyEngine;
+use crate::robot::udp::RobotLink;
+use crate::robot::wire::LOWCMD_LEN;
+
+/// Ticks of damping sent after a stop was asked for, before the loop ends.
+pub const SHUTDOWN_DAMPING_TICKS: u64 = 100;
+/// A tick that starts later than this fraction of a period after its deadline is late.
+const LATE_FRACTION: u64 = 10;
+
+/// Counters the loop keeps itself.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LoopCounters {
+    pub ticks: u64,
+    pub late_ticks: u64,
+    /// Periods skipped because a tick ran past the next deadline.
+    pub overruns: u64,
+    pub snapshots_dropped: u64,
+    pub replies_dropped: u64,
+    pub max_compute_ns: u64,
+}
+
+/// Reads CLOCK_MONOTONIC (ns).
+pub fn monotonic_ns() -> u64 {
+    clock_ns(libc::CLOCK_MONOTONIC)
+}
+
+/// Reads CLOCK_REALTIME (ns since the Unix epoch).
+pub fn realtime_ns() -> u64 {
+    clock_ns(libc::CLOCK_REALTIME)
+}
+
+fn clock_ns(clock: libc::clockid_t) -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: ts is a valid out-pointer; these clocks always exist on Linux.
+    unsafe { libc::clock_gettime(clock, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Sleeps until the absolute monotonic time `deadline_ns`.
+fn sleep_until(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+    };
+    // SAFETY: valid timespec; EINTR just wakes us early and the loop re-checks the time.
+    while unsafe {
+        libc::clock_nanosleep(
+            libc::CLOCK_MONOTONIC,
+            libc::TIMER_ABSTIME,
+            &ts,
+            std::ptr::null_mut(),
+        )
+    } == libc::EINTR
+    {}
+}
+
+/// Everything the loop thread owns.
+pub struct RtLoop<E> {
+    pub link: RobotLink,
+    pub controller: Controller<E>,
+    pub period_ns: u64,
+    pub snapshots: Producer<LocoState>,
+    pub requests: Consumer<(u64, Request)>,
+    pub replies: Producer<(u64, Reply)>,
+    pub stop: Arc<AtomicBool>,
+    /// Ticks to run at most (None = until stopped).
+    pub max_ticks: Option<u64>,
+}
+
+/// The per-tick state of the loop (kept apart so `tick` can be driven by a test clock).
+pub struct LoopState {
+    pub counters: LoopCounters,
+    pub start_ns: u64,
+    pub prev_tick_ns: u64,
+    pub last_state_ns: Option<u64>,
+    pub last_state_utc_ns: u64,
+    pub snapshot: LocoState,
+    pub frame: [u8; LOWCMD_LEN],
+    pub stopping_since: Option<u64>,
+}
+
+impl LoopState {
+    pub fn new(now_ns: u64) -> LoopState {
+        LoopState {
+            counters: LoopCounters::default(),
+            start_ns: now_ns,
+            prev_tick_ns: now_ns,
+            last_state_ns: None,
+            last_state_utc_ns: 0,
+            snapshot: LocoState::default(),
+            frame: [0; LOWCMD_LEN],
+            stopping_since: None,
+        }
+    }
+}
+
+impl<E: PolicyEngine> RtLoop<E> {
+    /// Runs until stopped (or `max_ticks`), then sends damping for a while and returns.
+    pub fn run(mut self) -> (LoopCounters, RtLoop<E>) {
+        let start = monotonic_ns();
+        let mut st = LoopState::new(start);
+        let mut deadline = start + self.period_ns;
+        loop {
+            sleep_until(deadline);
+            let now = monotonic_ns();
+            let late_by = now.saturating_sub(deadline);
+            if late_by > self.period_ns / LATE_FRACTION {
+                st.counters.late_ticks += 1;
+            }
+            // Missed periods are skipped, never queued.
+            if late_by >= self.period_ns {
+                let missed = late_by / self.period_ns;
+                st.counters.overruns += missed;
+                deadline += missed * self.period_ns;
+            }
+            let stop_asked = self.stop.load(Ordering::Relaxed)
+                || signals::received()
+                || self.max_ticks.is_some_and(|m| st.counters.ticks >= m);
+            if stop_asked && st.stopping_since.is_none() {
+                st.stopping_since = Some(st.counters.ticks);
+            }
+            if st
+                .stopping_since
+                .is_some_and(|t| st.counters.ticks >= t + SHUTDOWN_DAMPING_TICKS)
+            {
+                break;
+            }
+            self.tick(&mut st, now);
+            deadline += self.period_ns;
+        }
+        (st.counters, self)
+    }
+
+    /// One tick at monotonic time `now_ns`.
+    pub fn tick(&mut self, st: &mut LoopState, now_ns: u64) {
+        let period_ns = now_ns - st.prev_tick_ns;
+        st.prev_tick_ns = now_ns;
+        if self.link.poll() {
+            st.last_state_ns = Some(now_ns);
+            st.last_state_utc_ns = realtime_ns();
+        }
+        let state_age_s = st.last_state_ns.map_or(0.0, |t| (now_ns - t) as f32 * 1e-9);
+        let latest = self.link.latest().copied();
+        let input = TickInput {
+            state: latest.as_ref(),
+            state_age_s,
+        };
+        while let Some((id, req)) = self.requests.pop() {
+            let reply = self.controller.request(req, &input);
+            if self.replies.push((id, reply)).is_err() {
+                st.counters.replies_dropped += 1;
+            }
+        }
+        let safe = if st.stopping_since.is_some() {
+            self.controller.supervisor().damping()
+        } else {
+            self.controller.tick(&input)
+        };
+        if safe.frame().encode(&mut st.frame).is_err() {
+            // The supervisor approves only finite frames; this is the last line anyway.
+            let _ = self
+                .controller
+                .supervisor()
+                .damping()
+                .frame()
+                .encode(&mut st.frame);
+        }
+        // A send error (robot not listening yet) is counted by the link; the loop goes on.
+        let _ = self.link.send(&st.frame);
+
+        let s = &mut st.snapshot;
+        self.controller.snapshot(&input, s);
+        s.time_ns = now_ns - st.start_ns;
+        s.state_utc_ns = st.last_state_utc_ns;
+        s.robot_ok = (st.last_state_ns.is_some()
+            && state_age_s < self.controller.supervisor().silence_timeout_s())
+            as u8;
+        let c = &st.counters;
+        s.late_ticks = c.late_ticks;
+        s.overruns = c.overruns;
+        s.snapshots_dropped = c.snapshots_dropped;
+        let l = self.link.stats();
+        s.datagrams = l.datagrams;
+        s.accepted = l.accepted;
+        s.wrong_length = l.wrong_length;
+        s.wrong_level = l.wrong_level;
+        s.bad_crc = l.bad_crc;
+        s.old_firmware = l.old_firmware;
+        s.non_finite = l.non_finite;
+        s.sent = l.sent;
+        s.send_errors = l.send_errors;
+        s.period_ns = period_ns.min(u32::MAX as u64) as u32;
+        let compute_ns = monotonic_ns().saturating_sub(now_ns);
+        s.compute_ns = compute_ns.min(u32::MAX as u64) as u32;
+        st.counters.max_compute_ns = st.counters.max_compute_ns.max(compute_ns);
+        if self.snapshots.push(st.snapshot).is_err() {
+            st.counters.snapshots_dropped += 1;
+        }
+        st.counters.ticks += 1;
+    }
+}

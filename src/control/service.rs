@@ -1,0 +1,466 @@
+//! The service: the real-time loop thread plus the IPC thread that carries its snapshots and
+//! requests to iceoryx2 and turns what it sees into log lines. The loop never waits for it.
+
+use std::io;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::Duration;
+
+use crate::config::{Config, LoopConfig};
+use crate::control::controller::{Controller, Mode, Reply, Request};
+use crate::control::rt::{LoopCounters, RtLoop};
+use crate::control::stats::{Histogram, Percentiles};
+use crate::control::supervisor::TripCause;
+use crate::ipc::ring;
+use crate::ipc::service::{self as ipcsvc, IpcError, PendingCommand};
+use crate::ipc::types::{CommandMsg, LocoState, ReplyMsg, kind};
+use crate::policy::contract::PolicyContract;
+use crate::policy::{OnnxPolicy, PolicyLoadError};
+use crate::robot::udp::RobotLink;
+
+/// What a service run is asked to do.
+#[derive(Debug, Clone)]
+pub struct ServiceOptions {
+    pub instance: String,
+    /// End after this long (None = until a signal or `stop`).
+    pub duration: Option<Duration>,
+    pub stop: Arc<AtomicBool>,
+}
+
+/// Why the service could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error(transparent)]
+    Policy(#[from] PolicyLoadError),
+    #[error("robot link: cannot bind {bind} / connect {robot}: {source}")]
+    Link {
+        bind: SocketAddr,
+        robot: SocketAddr,
+        source: io::Error,
+    },
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    #[error("real-time settings refused and loop.realtime_required = true: {0}")]
+    Realtime(String),
+    #[error("a service thread failed: {0}")]
+    Thread(String),
+}
+
+/// What a finished run saw.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    pub counters: LoopCounters,
+    pub nominal_period_us: f64,
+    pub compute: Percentiles,
+    pub period: Percentiles,
+    /// |period − nominal|.
+    pub jitter: Percentiles,
+    pub last: LocoState,
+    pub events: Vec<String>,
+    pub requests: u64,
+    pub contract: PolicyContract,
+    pub realtime_notes: Vec<String>,
+}
+
+/// Applies SCHED_FIFO, CPU affinity and mlockall to the calling thread, as configured.
+/// Returns what was refused (each refusal is also logged loudly by the caller).
+pub fn apply_realtime(cfg: &LoopConfig) -> Vec<String> {
+    let mut refused = Vec::new();
+    if cfg.mlockall {
+        // SAFETY: plain syscall.
+        if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+            refused.push(format!("mlockall: {}", io::Error::last_os_error()));
+        }
+    }
+    if !cfg.cpu_affinity.is_empty() {
+        // SAFETY: cpu_set_t is plain data; CPU_SET indexes within its size.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            for &cpu in &cfg.cpu_affinity {
+                libc::CPU_SET(cpu, &mut set);
+            }
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                refused.push(format!(
+                    "CPU affinity {:?}: {}",
+                    cfg.cpu_affinity,
+                    io::Error::last_os_error()
+                ));
+            }
+        }
+    }
+    if cfg.sched_fifo_priority > 0 {
+        let param = libc::sched_param {
+            sched_priority: cfg.sched_fifo_priority,
+        };
+        // SAFETY: valid param for the calling thread.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+            refused.push(format!(
+                "SCHED_FIFO priority {}: {} (needs root or CAP_SYS_NICE and an rtprio limit)",
+                cfg.sched_fifo_priority,
+                io::Error::last_os_error()
+            ));
+        }
+    }
+    refused
+}
+
+/// Loads the policy, opens the link and runs the service until it is stopped.
+pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, ServiceError> {
+    let model = cfg.resolve(&cfg.policy.model);
+    let (engine, contract) = OnnxPolicy::load(&model, cfg)?;
+    let link = RobotLink::open(cfg.robot.bind, cfg.robot.address).map_err(|source| {
+        ServiceError::Link {
+            bind: cfg.robot.bind,
+            robot: cfg.robot.address,
+            source,
+        }
+    })?;
+    tracing::info!(
+        robot = %cfg.robot.address,
+        local = %link.local_addr().map(|a| a.to_string()).unwrap_or_default(),
+        model = %model.display(),
+        obs_dim = contract.obs_dim,
+        history = contract.history_len,
+        "service starting in Passive (nothing moves until `himha stand`)"
+    );
+    if cfg.safety.dry_run {
+        tracing::warn!("dry run: only damping frames are sent");
+    }
+
+    let (snap_tx, snap_rx) = ring::channel::<LocoState>(1024);
+    let (req_tx, req_rx) = ring::channel::<(u64, Request)>(32);
+    let (rep_tx, rep_rx) = ring::channel::<(u64, Reply)>(32);
+    let ipc_stop = Arc::new(AtomicBool::new(false));
+
+    // The IPC thread builds its iceoryx2 ports itself (they cannot move between threads).
+    let (ready_tx, ready_rx) = mpsc::channel();
+    let bridge = {
+        let instance = opts.instance.clone();
+        let stop = Arc::clone(&ipc_stop);
+        let lease_s = cfg.link.lease_s;
+        let period_ns = (1e9 / cfg.control_loop.rate_hz) as u64;
+        std::thread::Builder::new()
+            .name("himha-ipc".into())
+            .spawn(move || {
+                let mut b =
+                    match Bridge::new(&instance, snap_rx, req_tx, rep_rx, lease_s, period_ns) {
+                        Ok(b) => {
+                            let _ = ready_tx.send(Ok(()));
+                            b
+                        }
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(e));
+                            return None;
+                        }
+                    };
+                b.run(&stop);
+                Some(b.finish())
+            })
+            .map_err(|e| ServiceError::Thread(e.to_string()))?
+    };
+    ready_rx
+        .recv()
+        .map_err(|e| ServiceError::Thread(e.to_string()))??;
+
+    let controller = Controller::new(cfg, engine, contract.clone());
+    let period_ns = (1e9 / cfg.control_loop.rate_hz) as u64;
+    let rt = RtLoop {
+        link,
+        controller,
+        period_ns,
+        snapshots: snap_tx,
+        requests: req_rx,
+        replies: rep_tx,
+        stop: Arc::clone(&opts.stop),
+        max_ticks: opts
+            .duration
+            .map(|d| (d.as_secs_f64() * cfg.control_loop.rate_hz) as u64),
+    };
+    let loop_cfg = cfg.control_loop.clone();
+    let (rt_ready_tx, rt_ready_rx) = mpsc::channel();
+    let rt_thread = std::thread::Builder::new()
+        .name("himha-rt".into())
+        .spawn(move || {
+            let refused = apply_realtime(&loop_cfg);
+            let fatal = loop_cfg.realtime_required && !refused.is_empty();
+            let _ = rt_ready_tx.send((refused, fatal));
+            if fatal {
+                return None;
+            }
+            let (counters, _rt) = rt.run();
+            Some(counters)
+        })
+        .map_err(|e| ServiceError::Thread(e.to_string()))?;
+    let (realtime_notes, fatal) = rt_ready_rx
+        .recv()
+        .map_err(|e| ServiceError::Thread(e.to_string()))?;
+    for r in &realtime_notes {
+        tracing::error!("REAL-TIME SETTING REFUSED: {r}");
+    }
+    let counters = rt_thread
+        .join()
+        .map_err(|_| ServiceError::Thread("the real-time thread panicked".into()))?;
+    ipc_stop.store(true, Ordering::Relaxed);
+    let bridged = bridge
+        .join()
+        .map_err(|_| ServiceError::Thread("the IPC thread panicked".into()))?;
+    if fatal {
+        return Err(ServiceError::Realtime(realtime_notes.join("; ")));
+    }
+    let counters = counters.ok_or_else(|| ServiceError::Thread("loop did not run".into()))?;
+    let b = bridged.ok_or_else(|| ServiceError::Thread("IPC thread did not run".into()))?;
+    Ok(RunSummary {
+        counters,
+        nominal_period_us: period_ns as f64 / 1000.0,
+        compute: b.compute.percentiles(),
+        period: b.period.percentiles(),
+        jitter: b.jitter.percentiles(),
+        last: b.last,
+        events: b.events,
+        requests: b.requests,
+        contract,
+        realtime_notes,
+    })
+}
+
+/// What the IPC thread hands back at the end.
+struct Bridged {
+    compute: Histogram,
+    period: Histogram,
+    jitter: Histogram,
+    last: LocoState,
+    events: Vec<String>,
+    requests: u64,
+}
+
+/// The IPC thread: iceoryx2 on one side, the loop's queues on the other.
+struct Bridge {
+    instance: String,
+    _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    publisher: ipcsvc::StatePublisher,
+    server: ipcsvc::CommandServer,
+    snapshots: ring::Consumer<LocoState>,
+    requests: ring::Producer<(u64, Request)>,
+    replies: ring::Consumer<(u64, Reply)>,
+    pending: Vec<(u64, PendingCommand)>,
+    next_id: u64,
+    default_lease_s: f32,
+    period_ns: u64,
+    out: Bridged,
+    reported_rejections: u64,
+    reported_old_firmware: bool,
+    publish_errors: u64,
+}
+
+const MAX_EVENTS: usize = 500;
+
+impl Bridge {
+    fn new(
+        instance: &str,
+        snapshots: ring::Consumer<LocoState>,
+        requests: ring::Producer<(u64, Request)>,
+        replies: ring::Consumer<(u64, Reply)>,
+        default_lease_s: f32,
+        period_ns: u64,
+    ) -> Result<Bridge, IpcError> {
+        let node = ipcsvc::node(instance, "himha_service")?;
+        let publisher = ipcsvc::state_publisher(&node, instance)?;
+        let server = ipcsvc::command_server(&node, instance)?;
+        Ok(Bridge {
+            instance: instance.to_owned(),
+            _node: node,
+            publisher,
+            server,
+            snapshots,
+            requests,
+            replies,
+            pending: Vec::new(),
+            next_id: 1,
+            default_lease_s,
+            period_ns,
+            out: Bridged {
+                compute: Histogram::default(),
+                period: Histogram::default(),
+                jitter: Histogram::default(),
+                last: LocoState::default(),
+                events: Vec::new(),
+                requests: 0,
+            },
+            reported_rejections: 0,
+            reported_old_firmware: false,
+            publish_errors: 0,
+        })
+    }
+
+    fn run(&mut self, stop: &AtomicBool) {
+        tracing::debug!(instance = %self.instance, "IPC ready");
+        while !stop.load(Ordering::Relaxed) {
+            self.serve_requests();
+            self.drain_snapshots();
+            std::thread::sleep(Duration::from_micros(500));
+        }
+        // Whatever the loop produced before it ended.
+        self.drain_snapshots();
+        self.serve_requests();
+    }
+
+    fn finish(self) -> Bridged {
+        if self.publish_errors > 0 {
+            tracing::warn!(errors = self.publish_errors, "state samples not published");
+        }
+        self.out
+    }
+
+    fn serve_requests(&mut self) {
+        loop {
+            let active = match self.server.receive() {
+                Ok(Some(a)) => a,
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!("command service: {e}");
+                    break;
+                }
+            };
+            self.out.requests += 1;
+            let msg = *active.payload();
+            let Some(req) = self.decode(&msg) else {
+                let text = format!("unknown request kind {}", msg.kind);
+                tracing::warn!("{text}");
+                let _ = active.send_copy(ReplyMsg::new(false, self.out.last.mode, &text));
+                continue;
+            };
+            let id = self.next_id;
+            self.next_id += 1;
+            match self.requests.push((id, req)) {
+                Ok(()) => self.pending.push((id, active)),
+                Err(_) => {
+                    let _ = active.send_copy(ReplyMsg::new(
+                        false,
+                        self.out.last.mode,
+                        "the control loop is busy: too many requests at once",
+                    ));
+                }
+            }
+        }
+        while let Some((id, reply)) = self.replies.pop() {
+            let text = reply.to_string();
+            // Refreshes (a UAV renewing its lease) are not news; changes and refusals are.
+            if reply.refused.is_some() {
+                tracing::warn!("{text}");
+            } else if reply.request != Request::Status && reply.mode as u8 != self.out.last.mode {
+                tracing::info!("{text}");
+            } else {
+                tracing::debug!("{text}");
+            }
+            if let Some(k) = self.pending.iter().position(|(pid, _)| *pid == id) {
+                let (_, active) = self.pending.swap_remove(k);
+                let msg = ReplyMsg::new(reply.refused.is_none(), reply.mode as u8, &text);
+                let _ = active.send_copy(msg);
+            }
+        }
+    }
+
+    fn decode(&self, m: &CommandMsg) -> Option<Request> {
+        let a = m.args;
+        Some(match m.kind {
+            kind::STATUS => Request::Status,
+            kind::STAND => Request::Stand,
+            kind::WALK => Request::Walk {
+                vx_mps: a[0],
+                vy_mps: a[1],
+                wz_radps: a[2],
+                hold_s: a[3],
+            },
+            kind::DOCK_ON => Request::DockOn {
+                lease_s: if a[0] > 0.0 && a[0].is_finite() {
+                    a[0]
+                } else {
+                    self.default_lease_s
+                },
+            },
+            kind::DOCK_OFF => Request::DockOff,
+            kind::SIT => Request::Sit,
+            kind::DAMP => Request::Damp,
+            kind::CLEAR => Request::Clear,
+            _ => return None,
+        })
+    }
+
+    fn drain_snapshots(&mut self) {
+        while let Some(s) = self.snapshots.pop() {
+            if self.publisher.send_copy(s).is_err() {
+                self.publish_errors += 1;
+            }
+            self.observe(&s);
+        }
+    }
+
+    fn event(&mut self, line: String) {
+        if self.out.events.len() < MAX_EVENTS {
+            self.out.events.push(line);
+        }
+    }
+
+    /// Statistics and log lines from the snapshots (the loop itself never logs).
+    fn observe(&mut self, s: &LocoState) {
+        let prev = self.out.last;
+        self.out.compute.record_ns(s.compute_ns as u64);
+        if s.tick > 0 {
+            self.out.period.record_ns(s.period_ns as u64);
+            self.out
+                .jitter
+                .record_ns((s.period_ns as i64 - self.period_ns as i64).unsigned_abs());
+        }
+        let t = s.time_ns as f64 * 1e-9;
+        if s.mode != prev.mode || s.tick == 0 {
+            let mode = Mode::from_u8(s.mode).map_or("?", |m| m.name());
+            tracing::info!(tick = s.tick, "mode {mode}");
+            self.event(format!("{t:8.3} s  mode {mode}"));
+        }
+        if s.trip_cause != 0 && s.trip_cause != prev.trip_cause {
+            let cause = TripCause::from_u8(s.trip_cause).map_or("?", |c| c.name());
+            let joint = if s.trip_joint < 12 {
+                format!(
+                    " joint {}",
+                    crate::robot::joints::SDK_JOINT_NAMES[s.trip_joint as usize]
+                )
+            } else {
+                String::new()
+            };
+            tracing::error!(
+                tick = s.tick,
+                value = s.trip_value,
+                "SAFETY TRIP {cause}{joint}: damping until `himha clear`"
+            );
+            self.event(format!(
+                "{t:8.3} s  SAFETY TRIP {cause}{joint} (value {:.3})",
+                s.trip_value
+            ));
+        }
+        if s.trip_cause == 0 && prev.trip_cause != 0 {
+            tracing::info!(tick = s.tick, "trip cleared");
+            self.event(format!("{t:8.3} s  trip cleared"));
+        }
+        if s.old_firmware > 0 && !self.reported_old_firmware {
+            self.reported_old_firmware = true;
+            let e = crate::robot::wire::DecodeError::OldFirmware;
+            tracing::error!("{e}");
+            self.event(format!("{t:8.3} s  {e}"));
+        }
+        let rejected = s.wrong_length + s.wrong_level + s.bad_crc + s.non_finite;
+        // At most one line a second about rejected frames.
+        if rejected > self.reported_rejections && s.tick.is_multiple_of(500) {
+            tracing::warn!(
+                wrong_length = s.wrong_length,
+                wrong_level = s.wrong_level,
+                bad_crc = s.bad_crc,
+                non_finite = s.non_finite,
+                "state frames rejected"
+            );
+            self.reported_rejections = rejected;
+        }
+        self.out.last = *s;
+    }
+}

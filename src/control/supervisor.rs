@@ -1,0 +1,327 @@
+//! The safety supervisor. It owns the only way to make a [`SafeCmd`], the one type the loop
+//! can put on the wire, so no mode, policy or request can reach the motors around it.
+//! Every trip is latched with its cause until a person clears it; while latched, and in
+//! dry-run, only damping frames leave.
+
+use std::fmt;
+
+use crate::config::{Config, button_mask};
+use crate::control::pd::JointLimits;
+use crate::robot::wire::{LowCmd, LowState, MotorCmd, NUM_JOINTS, Remote};
+
+/// Why the supervisor stopped the robot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum TripCause {
+    /// No valid state frame for longer than the silence timeout.
+    Silence = 1,
+    /// Roll or pitch beyond the thresholds.
+    Fall = 2,
+    /// A measured joint position beyond its limit.
+    JointLimit = 3,
+    /// A policy output or torque that is NaN or infinite.
+    NonFinite = 4,
+    /// Unitree's PowerProtect: mechanical power above the limit for too long.
+    Power = 5,
+    /// The e-stop buttons on the handheld remote.
+    RemoteEstop = 6,
+    /// `himha damp` (the software e-stop).
+    CliEstop = 7,
+}
+
+impl TripCause {
+    pub fn name(self) -> &'static str {
+        match self {
+            TripCause::Silence => "silence",
+            TripCause::Fall => "fall",
+            TripCause::JointLimit => "joint-limit",
+            TripCause::NonFinite => "non-finite",
+            TripCause::Power => "power",
+            TripCause::RemoteEstop => "remote-estop",
+            TripCause::CliEstop => "cli-estop",
+        }
+    }
+
+    pub fn from_u8(v: u8) -> Option<TripCause> {
+        Some(match v {
+            1 => TripCause::Silence,
+            2 => TripCause::Fall,
+            3 => TripCause::JointLimit,
+            4 => TripCause::NonFinite,
+            5 => TripCause::Power,
+            6 => TripCause::RemoteEstop,
+            7 => TripCause::CliEstop,
+            _ => return None,
+        })
+    }
+}
+
+/// A latched trip: cause, when, and the value that caused it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Trip {
+    pub cause: TripCause,
+    pub tick: u64,
+    /// The joint (SDK index) for joint-limit trips, else 255.
+    pub joint: u8,
+    /// The offending value (seconds of silence, radians, watts...).
+    pub value: f32,
+}
+
+/// A command frame the supervisor has approved. Only this module can make one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SafeCmd(LowCmd);
+
+impl SafeCmd {
+    pub fn frame(&self) -> &LowCmd {
+        &self.0
+    }
+
+    /// True if every joint gets the damping command (Kp = 0, Kd > 0, no torque, no target).
+    pub fn is_damping(&self) -> bool {
+        self.0.motors[..NUM_JOINTS]
+            .iter()
+            .all(|m| m.kp == 0.0 && m.kd > 0.0 && m.tau_nm == 0.0 && m.dq_radps == 0.0)
+    }
+}
+
+/// Why a trip could not be cleared.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ClearRefusal {
+    NoState,
+    Silent { age_s: f32 },
+    EstopHeld,
+    Tilted { roll_rad: f32, pitch_rad: f32 },
+    JointOutside { joint: u8, q_rad: f32 },
+}
+
+impl fmt::Display for ClearRefusal {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ClearRefusal::NoState => write!(f, "no state from the robot"),
+            ClearRefusal::Silent { age_s } => {
+                write!(
+                    f,
+                    "the robot is still silent (last state {:.0} ms ago)",
+                    age_s * 1e3
+                )
+            }
+            ClearRefusal::EstopHeld => write!(f, "the remote's e-stop buttons are still held"),
+            ClearRefusal::Tilted {
+                roll_rad,
+                pitch_rad,
+            } => write!(
+                f,
+                "the trunk is still tilted (roll {roll_rad:.2} rad, pitch {pitch_rad:.2} rad)"
+            ),
+            ClearRefusal::JointOutside { joint, q_rad } => write!(
+                f,
+                "joint {} is still outside its limits ({q_rad:.3} rad)",
+                crate::robot::joints::SDK_JOINT_NAMES[*joint as usize]
+            ),
+        }
+    }
+}
+
+/// What the supervisor watches in one state.
+#[derive(Debug, Clone)]
+pub struct Supervisor {
+    silence_timeout_s: f32,
+    max_roll_rad: f32,
+    max_pitch_rad: f32,
+    limit_margin_rad: f32,
+    limits: JointLimits,
+    power_limit_w: f32,
+    power_trip_count: u32,
+    estop_mask: u16,
+    damping: LowCmd,
+    dry_run: bool,
+    power_counter: u32,
+    last_power_w: f32,
+    latched: Option<Trip>,
+    trips: u32,
+}
+
+/// Roll and pitch (rad) of a (w, x, y, z) quaternion.
+pub fn roll_pitch(q: [f32; 4]) -> (f32, f32) {
+    let [w, x, y, z] = q;
+    let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
+    let pitch = (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin();
+    (roll, pitch)
+}
+
+impl Supervisor {
+    pub fn new(cfg: &Config) -> Supervisor {
+        let s = &cfg.safety;
+        let mut damping = LowCmd::default();
+        for m in damping.motors[..NUM_JOINTS].iter_mut() {
+            *m = MotorCmd::damping(cfg.modes.damping_kd);
+        }
+        Supervisor {
+            silence_timeout_s: s.silence_timeout_ms / 1000.0,
+            max_roll_rad: s.max_roll_rad,
+            max_pitch_rad: s.max_pitch_rad,
+            limit_margin_rad: s.joint_limit_margin_rad,
+            limits: JointLimits::from_config(&cfg.joints),
+            power_limit_w: s.power_limit_w,
+            power_trip_count: s.power_trip_count,
+            estop_mask: button_mask(&s.estop_buttons).expect("validated at load"),
+            damping,
+            dry_run: s.dry_run,
+            power_counter: 0,
+            last_power_w: 0.0,
+            latched: None,
+            trips: 0,
+        }
+    }
+
+    pub fn latched(&self) -> Option<Trip> {
+        self.latched
+    }
+
+    pub fn trips(&self) -> u32 {
+        self.trips
+    }
+
+    pub fn power_w(&self) -> f32 {
+        self.last_power_w
+    }
+
+    pub fn silence_timeout_s(&self) -> f32 {
+        self.silence_timeout_s
+    }
+
+    pub fn dry_run(&self) -> bool {
+        self.dry_run
+    }
+
+    /// Latches a trip unless one is latched already (the first cause is the one that matters).
+    pub fn trip(&mut self, trip: Trip) {
+        if self.latched.is_none() {
+            self.latched = Some(trip);
+            self.trips += 1;
+        }
+    }
+
+    /// Checks one tick. `moving` is true in the modes that drive the joints; silence, fall,
+    /// limits and power only matter there. The remote e-stop works in every mode.
+    pub fn check(&mut self, tick: u64, moving: bool, state: Option<&LowState>, state_age_s: f32) {
+        let trip = |cause, joint: usize, value: f32| Trip {
+            cause,
+            tick,
+            joint: joint as u8,
+            value,
+        };
+        let Some(st) = state else {
+            return;
+        };
+        let remote = Remote::decode(&st.wireless_remote);
+        if remote.held(self.estop_mask) {
+            self.trip(trip(TripCause::RemoteEstop, 255, remote.buttons as f32));
+        }
+        let power: f32 = st.motors[..NUM_JOINTS]
+            .iter()
+            .map(|m| (m.tau_est_nm * m.dq_radps).abs())
+            .sum();
+        self.last_power_w = power;
+        if !moving {
+            self.power_counter = 0;
+            return;
+        }
+        if state_age_s > self.silence_timeout_s {
+            self.trip(trip(TripCause::Silence, 255, state_age_s));
+            return;
+        }
+        let (roll, pitch) = roll_pitch(st.imu.quaternion_wxyz);
+        if roll.abs() > self.max_roll_rad {
+            self.trip(trip(TripCause::Fall, 255, roll));
+        }
+        if pitch.abs() > self.max_pitch_rad {
+            self.trip(trip(TripCause::Fall, 255, pitch));
+        }
+        if let Some((i, q)) = self.joint_outside_limits(st) {
+            self.trip(trip(TripCause::JointLimit, i, q));
+        }
+        if power > self.power_limit_w {
+            self.power_counter += 1;
+        } else {
+            self.power_counter = self.power_counter.saturating_sub(1);
+        }
+        if self.power_counter > self.power_trip_count {
+            self.trip(trip(TripCause::Power, 255, power));
+        }
+    }
+
+    fn joint_outside_limits(&self, st: &LowState) -> Option<(usize, f32)> {
+        let m = self.limit_margin_rad;
+        (0..NUM_JOINTS).find_map(|i| {
+            let q = st.motors[i].q_rad;
+            let outside = q < self.limits.q_min_rad.0[i] - m || q > self.limits.q_max_rad.0[i] + m;
+            outside.then_some((i, q))
+        })
+    }
+
+    /// Clears a latched trip, if its cause is gone. The robot stays in Damping.
+    pub fn clear(
+        &mut self,
+        state: Option<&LowState>,
+        state_age_s: f32,
+    ) -> Result<(), ClearRefusal> {
+        if self.latched.is_none() {
+            return Ok(());
+        }
+        let Some(st) = state else {
+            return Err(ClearRefusal::NoState);
+        };
+        if state_age_s > self.silence_timeout_s {
+            return Err(ClearRefusal::Silent { age_s: state_age_s });
+        }
+        if Remote::decode(&st.wireless_remote).held(self.estop_mask) {
+            return Err(ClearRefusal::EstopHeld);
+        }
+        let (roll, pitch) = roll_pitch(st.imu.quaternion_wxyz);
+        if roll.abs() > self.max_roll_rad || pitch.abs() > self.max_pitch_rad {
+            return Err(ClearRefusal::Tilted {
+                roll_rad: roll,
+                pitch_rad: pitch,
+            });
+        }
+        if let Some((i, q)) = self.joint_outside_limits(st) {
+            return Err(ClearRefusal::JointOutside {
+                joint: i as u8,
+                q_rad: q,
+            });
+        }
+        self.latched = None;
+        self.power_counter = 0;
+        Ok(())
+    }
+
+    /// The damping frame: what leaves whenever anything is wrong.
+    pub fn damping(&self) -> SafeCmd {
+        SafeCmd(self.damping)
+    }
+
+    /// Approves a proposed frame: non-finite values trip and become damping; a latched trip
+    /// or dry-run send damping instead of the proposal.
+    pub fn approve(&mut self, tick: u64, proposal: &LowCmd) -> SafeCmd {
+        let bad = proposal.motors.iter().position(|m| {
+            !(m.q_rad.is_finite()
+                && m.dq_radps.is_finite()
+                && m.tau_nm.is_finite()
+                && m.kp.is_finite()
+                && m.kd.is_finite())
+        });
+        if let Some(motor) = bad {
+            self.trip(Trip {
+                cause: TripCause::NonFinite,
+                tick,
+                joint: motor as u8,
+                value: f32::NAN,
+            });
+        }
+        if self.latched.is_some() || self.dry_run {
+            return self.damping();
+        }
+        SafeCmd(*proposal)
+    }
+}

@@ -1,0 +1,217 @@
+//! The iceoryx2 services of one himha instance, built the same way by every process:
+//! `himha/<instance>/state` (publish-subscribe, [`LocoState`], every tick) and
+//! `himha/<instance>/command` (request-response, [`CommandMsg`] -> [`ReplyMsg`]).
+//! Each instance has its own shared-memory prefix and root folder, so several services (and
+//! parallel tests) on one machine never see each other.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::port::client::Client;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
+use iceoryx2::service::builder::request_response::RequestResponseOpenError;
+
+use crate::ipc::types::{CommandMsg, LocoState, ReplyMsg};
+
+pub type StatePublisher = Publisher<ipc::Service, LocoState, ()>;
+pub type StateSubscriber = Subscriber<ipc::Service, LocoState, ()>;
+pub type CommandServer = Server<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
+pub type CommandClient = Client<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
+pub type PendingCommand = ActiveRequest<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
+
+/// An IPC failure, with what was being done.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error(
+        "no himha service is running on instance {0:?} (start one with `himha run` or `himha sim`)"
+    )]
+    NoService(String),
+    #[error("himha service on instance {instance:?} did not answer within {timeout_ms} ms")]
+    Timeout { instance: String, timeout_ms: u64 },
+    #[error("iceoryx2: {what}: {message}")]
+    Iceoryx { what: &'static str, message: String },
+}
+
+fn iox<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> IpcError {
+    move |e| IpcError::Iceoryx {
+        what,
+        message: e.to_string(),
+    }
+}
+
+/// The iceoryx2 configuration of an instance: its own prefix and root folder.
+pub fn instance_config(instance: &str) -> Result<Config, IpcError> {
+    let mut cfg = Config::default();
+    cfg.global.prefix =
+        FileName::new(format!("himha_{instance}_").as_bytes()).map_err(iox("prefix"))?;
+    let root = std::env::temp_dir().join(format!("himha_iox2/{instance}/"));
+    let root = Path::new(root.to_string_lossy().as_bytes()).map_err(iox("root path"))?;
+    cfg.global.set_root_path(&root);
+    Ok(cfg)
+}
+
+/// An iceoryx2 node of this instance. Signals are left to himha.
+pub fn node(instance: &str, name: &str) -> Result<Node<ipc::Service>, IpcError> {
+    set_log_level(LogLevel::Error);
+    let cfg = instance_config(instance)?;
+    NodeBuilder::new()
+        .name(&NodeName::new(name).map_err(iox("node name"))?)
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(iox("create node"))
+}
+
+fn state_name(instance: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(&format!("himha/{instance}/state")).map_err(iox("service name"))
+}
+
+fn command_name(instance: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(&format!("himha/{instance}/command")).map_err(iox("service name"))
+}
+
+/// State service settings: a late subscriber gets the newest sample; a slow subscriber loses
+/// its oldest samples (safe overflow), so the publisher never waits.
+const STATE_HISTORY: usize = 1;
+const STATE_BUFFER: usize = 512;
+const MAX_SUBSCRIBERS: usize = 8;
+const MAX_CLIENTS: usize = 16;
+
+/// The publishing side, for the service itself.
+pub fn state_publisher(
+    node: &Node<ipc::Service>,
+    instance: &str,
+) -> Result<StatePublisher, IpcError> {
+    let svc = node
+        .service_builder(&state_name(instance)?)
+        .publish_subscribe::<LocoState>()
+        .history_size(STATE_HISTORY)
+        .subscriber_max_buffer_size(STATE_BUFFER)
+        .subscriber_max_borrowed_samples(4)
+        .enable_safe_overflow(true)
+        .max_publishers(1)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .open_or_create()
+        .map_err(iox("state service"))?;
+    svc.publisher_builder()
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .max_loaned_samples(2)
+        .create()
+        .map_err(iox("state publisher"))
+}
+
+/// A subscriber to the state of a running service (`buffer` samples kept, oldest dropped).
+pub fn state_subscriber(
+    node: &Node<ipc::Service>,
+    instance: &str,
+    buffer: usize,
+) -> Result<StateSubscriber, IpcError> {
+    let svc = match node
+        .service_builder(&state_name(instance)?)
+        .publish_subscribe::<LocoState>()
+        .open()
+    {
+        Ok(svc) => svc,
+        Err(PublishSubscribeOpenError::DoesNotExist) => {
+            return Err(IpcError::NoService(instance.to_owned()));
+        }
+        Err(e) => return Err(iox("open state service")(e)),
+    };
+    svc.subscriber_builder()
+        .buffer_size(buffer.clamp(1, STATE_BUFFER))
+        .create()
+        .map_err(iox("state subscriber"))
+}
+
+/// The serving side of the command service.
+pub fn command_server(
+    node: &Node<ipc::Service>,
+    instance: &str,
+) -> Result<CommandServer, IpcError> {
+    let svc = node
+        .service_builder(&command_name(instance)?)
+        .request_response::<CommandMsg, ReplyMsg>()
+        .max_clients(MAX_CLIENTS)
+        .max_servers(1)
+        .max_active_requests_per_client(4)
+        .max_response_buffer_size(4)
+        .open_or_create()
+        .map_err(iox("command service"))?;
+    svc.server_builder().create().map_err(iox("command server"))
+}
+
+/// A client of a running service's command service.
+pub fn command_client(
+    node: &Node<ipc::Service>,
+    instance: &str,
+) -> Result<CommandClient, IpcError> {
+    let svc = match node
+        .service_builder(&command_name(instance)?)
+        .request_response::<CommandMsg, ReplyMsg>()
+        .open()
+    {
+        Ok(svc) => svc,
+        Err(RequestResponseOpenError::DoesNotExist) => {
+            return Err(IpcError::NoService(instance.to_owned()));
+        }
+        Err(e) => return Err(iox("open command service")(e)),
+    };
+    svc.client_builder().create().map_err(iox("command client"))
+}
+
+/// Sends one request and waits for the reply.
+pub fn call(
+    client: &CommandClient,
+    instance: &str,
+    msg: CommandMsg,
+    timeout: Duration,
+) -> Result<ReplyMsg, IpcError> {
+    let pending = client.send_copy(msg).map_err(iox("send request"))?;
+    if pending.number_of_server_connections() == 0 {
+        return Err(IpcError::NoService(instance.to_owned()));
+    }
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(r) = pending.receive().map_err(iox("receive reply"))? {
+            return Ok(*r.payload());
+        }
+        if Instant::now() > deadline {
+            return Err(IpcError::Timeout {
+                instance: instance.to_owned(),
+                timeout_ms: timeout.as_millis() as u64,
+            });
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+/// One request and its reply, in one go (a short-lived CLI process).
+pub fn request_once(instance: &str, msg: CommandMsg) -> Result<ReplyMsg, IpcError> {
+    let node = node(instance, &format!("himha_cli_{}", std::process::id()))?;
+    let client = command_client(&node, instance)?;
+    call(&client, instance, msg, Duration::from_millis(1000))
+}
+
+/// The newest state of a running service.
+pub fn latest_state(instance: &str, timeout: Duration) -> Result<LocoState, IpcError> {
+    let node = node(instance, &format!("himha_status_{}", std::process::id()))?;
+    let sub = state_subscriber(&node, instance, 1)?;
+    let deadline = Instant::now() + timeout;
+    let mut latest = None;
+    loop {
+        while let Some(s) = sub.receive().map_err(iox("receive state"))? {
+            latest = Some(*s.payload());
+        }
+        if let Some(s) = latest {
+            return Ok(s);
+        }
+        if Instant::now() > deadline {
+            return Err(IpcError::NoService(instance.to_owned()));
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}

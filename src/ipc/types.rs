@@ -1,0 +1,217 @@
+//! The fixed-size messages on the local IPC. `#[repr(C)]`, no pointers: they go through shared
+//! memory as they are. Bump the `type_name` version whenever a layout changes.
+
+use iceoryx2::prelude::*;
+
+/// The longest observation history carried (6 steps x 46).
+pub const MAX_OBS: usize = 276;
+/// Bytes of text in a reply.
+pub const REPLY_TEXT_LEN: usize = 192;
+
+/// The service's state after one tick. Published every tick.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("himha::LocoState_v1")]
+pub struct LocoState {
+    /// Loop tick (2 ms at 500 Hz) since the service started.
+    pub tick: u64,
+    /// Monotonic time since the service started, ns.
+    pub time_ns: u64,
+    /// UTC time of the state frame this tick used, ns since the Unix epoch (0 = none).
+    pub state_utc_ns: u64,
+    /// The robot's own time stamp of that frame.
+    pub robot_tick: u32,
+    /// [`crate::control::Mode`] as u8.
+    pub mode: u8,
+    /// D as fed to the policy (0 or 1).
+    pub docking: u8,
+    /// 1 while a docking lease is valid.
+    pub lease_valid: u8,
+    /// 1 while docking with an expired lease: level posture, zero velocity.
+    pub lease_expired: u8,
+    /// 1 if a stand-up or sit-down ramp has finished.
+    pub ramp_done: u8,
+    /// Latched trip cause ([`crate::control::TripCause`] as u8, 0 = none).
+    pub trip_cause: u8,
+    pub trip_joint: u8,
+    pub dry_run: u8,
+    /// 1 if a valid state arrived within the silence timeout.
+    pub robot_ok: u8,
+    /// 1 if a policy step ran this tick.
+    pub policy_ran: u8,
+    /// 1 if the remote's sticks drive the velocity command.
+    pub remote_active: u8,
+    pub _pad: [u8; 1],
+    pub trip_value: f32,
+    pub trips: u32,
+    pub state_age_s: f32,
+    /// The velocity command in force (vx m/s, vy m/s, yaw rate rad/s).
+    pub command: [f32; 3],
+    /// The policy's body-frame velocity estimate, m/s.
+    pub est_vel_mps: [f32; 3],
+    pub quaternion_wxyz: [f32; 4],
+    pub gyroscope_radps: [f32; 3],
+    pub accelerometer_mps2: [f32; 3],
+    pub rpy_rad: [f32; 3],
+    /// Joint state and commands, SDK order.
+    pub q_rad: [f32; 12],
+    pub dq_radps: [f32; 12],
+    pub tau_est_nm: [f32; 12],
+    pub q_target_rad: [f32; 12],
+    /// Feed-forward torque sent (host PD), N·m.
+    pub tau_cmd_nm: [f32; 12],
+    pub foot_force: [i16; 4],
+    /// The last applied action, policy order.
+    pub actions: [f32; 12],
+    pub policy_steps: u64,
+    /// The network input of the last policy step (first `obs_len` values used).
+    pub obs: [f32; MAX_OBS],
+    pub obs_len: u32,
+    pub power_w: f32,
+    /// Time this tick's compute took, ns (receive to send).
+    pub compute_ns: u32,
+    /// Time since the previous tick started, ns.
+    pub period_ns: u32,
+    pub late_ticks: u64,
+    pub overruns: u64,
+    /// Snapshots the loop could not hand to the IPC thread.
+    pub snapshots_dropped: u64,
+    /// Robot link counters.
+    pub datagrams: u64,
+    pub accepted: u64,
+    pub wrong_length: u64,
+    pub wrong_level: u64,
+    pub bad_crc: u64,
+    pub old_firmware: u64,
+    pub non_finite: u64,
+    pub sent: u64,
+    pub send_errors: u64,
+}
+
+impl Default for LocoState {
+    fn default() -> Self {
+        // All-zero is a valid LocoState (Passive, nothing known).
+        LocoState {
+            tick: 0,
+            time_ns: 0,
+            state_utc_ns: 0,
+            robot_tick: 0,
+            mode: 0,
+            docking: 0,
+            lease_valid: 0,
+            lease_expired: 0,
+            ramp_done: 0,
+            trip_cause: 0,
+            trip_joint: 0,
+            dry_run: 0,
+            robot_ok: 0,
+            policy_ran: 0,
+            remote_active: 0,
+            _pad: [0],
+            trip_value: 0.0,
+            trips: 0,
+            state_age_s: 0.0,
+            command: [0.0; 3],
+            est_vel_mps: [0.0; 3],
+            quaternion_wxyz: [1.0, 0.0, 0.0, 0.0],
+            gyroscope_radps: [0.0; 3],
+            accelerometer_mps2: [0.0; 3],
+            rpy_rad: [0.0; 3],
+            q_rad: [0.0; 12],
+            dq_radps: [0.0; 12],
+            tau_est_nm: [0.0; 12],
+            q_target_rad: [0.0; 12],
+            tau_cmd_nm: [0.0; 12],
+            foot_force: [0; 4],
+            actions: [0.0; 12],
+            policy_steps: 0,
+            obs: [0.0; MAX_OBS],
+            obs_len: 0,
+            power_w: 0.0,
+            compute_ns: 0,
+            period_ns: 0,
+            late_ticks: 0,
+            overruns: 0,
+            snapshots_dropped: 0,
+            datagrams: 0,
+            accepted: 0,
+            wrong_length: 0,
+            wrong_level: 0,
+            bad_crc: 0,
+            old_firmware: 0,
+            non_finite: 0,
+            sent: 0,
+            send_errors: 0,
+        }
+    }
+}
+
+/// Request kinds on the command service.
+pub mod kind {
+    pub const STATUS: u32 = 0;
+    pub const STAND: u32 = 1;
+    pub const WALK: u32 = 2;
+    pub const DOCK_ON: u32 = 3;
+    pub const DOCK_OFF: u32 = 4;
+    pub const SIT: u32 = 5;
+    pub const DAMP: u32 = 6;
+    pub const CLEAR: u32 = 7;
+}
+
+/// A request to the service (the CLI, the UAV link, any local program).
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("himha::CommandMsg_v1")]
+pub struct CommandMsg {
+    pub kind: u32,
+    /// Who asks: 0 = CLI, 1 = UAV link.
+    pub source: u32,
+    /// WALK: vx, vy, wz, hold seconds. DOCK_ON: lease seconds in `args[0]`.
+    pub args: [f32; 4],
+}
+
+/// The service's answer.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("himha::ReplyMsg_v1")]
+pub struct ReplyMsg {
+    pub accepted: u8,
+    /// The mode after the request.
+    pub mode: u8,
+    pub text_len: u16,
+    pub text: [u8; REPLY_TEXT_LEN],
+}
+
+impl Default for ReplyMsg {
+    fn default() -> Self {
+        ReplyMsg {
+            accepted: 0,
+            mode: 0,
+            text_len: 0,
+            text: [0; REPLY_TEXT_LEN],
+        }
+    }
+}
+
+impl ReplyMsg {
+    pub fn new(accepted: bool, mode: u8, text: &str) -> ReplyMsg {
+        let mut r = ReplyMsg {
+            accepted: accepted as u8,
+            mode,
+            ..ReplyMsg::default()
+        };
+        // Cut at a character boundary so the text stays valid UTF-8.
+        let mut n = text.len().min(REPLY_TEXT_LEN);
+        while !text.is_char_boundary(n) {
+            n -= 1;
+        }
+        r.text[..n].copy_from_slice(&text.as_bytes()[..n]);
+        r.text_len = n as u16;
+        r
+    }
+
+    pub fn text(&self) -> &str {
+        let n = (self.text_len as usize).min(REPLY_TEXT_LEN);
+        std::str::from_utf8(&self.text[..n]).unwrap_or("<reply text is not UTF-8>")
+    }
+}
