@@ -6,7 +6,9 @@
 pub mod config;
 pub mod control;
 pub mod ipc;
+pub mod link;
 pub mod plant;
 pub mod policy;
+pub mod record;
 pub mod replay;
 pub mod robot;

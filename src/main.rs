@@ -47,6 +47,15 @@ struct Overrides {
     /// Run everything but send only damping frames.
     #[arg(long)]
     dry_run: bool,
+    /// Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (replaces link.listen).
+    #[arg(long, value_name = "ENDPOINT")]
+    zenoh_listen: Vec<String>,
+    /// Zenoh endpoint to connect to (replaces link.connect).
+    #[arg(long, value_name = "ENDPOINT")]
+    zenoh_connect: Vec<String>,
+    /// Do not start the UAV link.
+    #[arg(long)]
+    no_link: bool,
 }
 
 #[derive(Args, Clone)]
@@ -148,6 +157,14 @@ enum Cmd {
     Damp(InstanceArg),
     /// Clear a latched safety trip (the robot stays in Damping).
     Clear(InstanceArg),
+    /// The UAV link alone (zenoh <-> the service's IPC).
+    Link(himha::link::cli::LinkArgs),
+    /// A UAV-side bench tool: request docking, print what arrives, check the Safety Period.
+    Uav(himha::link::cli::UavArgs),
+    /// Record the service's state to MCAP.
+    Record(himha::record::cli::RecordArgs),
+    /// PNG figures from an MCAP recording.
+    Plot(himha::record::cli::PlotArgs),
     /// Show the service's state.
     Status {
         #[arg(long)]
@@ -205,8 +222,10 @@ fn real_main() -> Result<i32> {
         } => {
             let cfg = load_config(&config, &over)?;
             signals::install();
-            let summary = run_service(&cfg, options(&cfg, duration))?;
-            print_summary(&summary);
+            let link = start_link(&cfg)?;
+            let summary = run_service(&cfg, options(&cfg, duration));
+            stop_link(link);
+            print_summary(&summary?);
             Ok(0)
         }
         Cmd::Sim {
@@ -294,6 +313,10 @@ fn real_main() -> Result<i32> {
         Cmd::Damp(i) => request(&i.instance, kind::DAMP, [0.0; 4]),
         Cmd::Clear(i) => request(&i.instance, kind::CLEAR, [0.0; 4]),
         Cmd::Status { json, watch, inst } => status(&inst.instance, json, watch),
+        Cmd::Link(a) => himha::link::cli::link(a),
+        Cmd::Uav(a) => himha::link::cli::uav(a),
+        Cmd::Record(a) => himha::record::cli::record(a),
+        Cmd::Plot(a) => himha::record::cli::plot(a),
     }
 }
 
@@ -304,6 +327,9 @@ impl Overrides {
             bind: None,
             instance: None,
             dry_run: false,
+            zenoh_listen: Vec::new(),
+            zenoh_connect: Vec::new(),
+            no_link: false,
         }
     }
 }
@@ -335,6 +361,15 @@ fn load_config(path: &Path, over: &Overrides) -> Result<Config> {
     if over.dry_run {
         cfg.safety.dry_run = true;
     }
+    if !over.zenoh_listen.is_empty() {
+        cfg.link.listen = over.zenoh_listen.clone();
+    }
+    if !over.zenoh_connect.is_empty() {
+        cfg.link.connect = over.zenoh_connect.clone();
+    }
+    if over.no_link {
+        cfg.link.enabled = false;
+    }
     cfg.validate().map_err(|p| {
         anyhow::anyhow!(
             "{}: invalid after command-line overrides:\n{p}",
@@ -349,6 +384,29 @@ fn options(cfg: &Config, duration_s: Option<f64>) -> ServiceOptions {
         instance: cfg.ipc.instance.clone(),
         duration: duration_s.map(Duration::from_secs_f64),
         stop: Arc::new(AtomicBool::new(false)),
+    }
+}
+
+type LinkThread = (Arc<AtomicBool>, std::thread::JoinHandle<himha::link::LinkReport>);
+
+/// Starts the UAV link beside the service when the configuration enables it.
+fn start_link(cfg: &Config) -> Result<Option<LinkThread>> {
+    if !cfg.link.enabled {
+        return Ok(None);
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let handle = himha::link::spawn(&cfg.link, &cfg.ipc.instance, Arc::clone(&stop))
+        .context("UAV link (disable it with --no-link or link.enabled = false)")?;
+    Ok(Some((stop, handle)))
+}
+
+fn stop_link(link: Option<LinkThread>) {
+    if let Some((stop, handle)) = link {
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        match handle.join() {
+            Ok(report) => println!("{report}"),
+            Err(_) => println!("UAV link thread panicked"),
+        }
     }
 }
 
@@ -648,7 +706,10 @@ fn sim(config: &Path, over: &Overrides, duration: f64, script: Script) -> Result
         let stand_s = cfg.modes.stand_duration_s as f64;
         std::thread::spawn(move || demo_script(&instance, stand_s, duration))
     });
-    let summary = run_service(&cfg, opts)?;
+    let link = start_link(&cfg)?;
+    let summary = run_service(&cfg, opts);
+    stop_link(link);
+    let summary = summary?;
     if let Some(d) = driver {
         match d.join() {
             Ok(Ok(())) => {}

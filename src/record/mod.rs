@@ -1,0 +1,3 @@
+//! The flight recorder (MCAP) and its plots.
+
+pub mod cli;
