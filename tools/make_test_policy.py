@@ -30,7 +30,7 @@ SEEDS = {"himha": 46, "himloco": 45}
 MODEL_PATHS = {"himha": "policies/himha_test.onnx", "himloco": "tests/fixtures/himloco_test.onnx"}
 GOLDEN_PATHS = {"himha": "tests/fixtures/himha_test_golden.json",
                 "himloco": "tests/fixtures/himloco_test_golden.json"}
-BROKEN = ("bad_input_size", "missing_est_vel", "wrong_joint_order", "no_metadata")
+BROKEN = ("bad_input_size", "missing_est_vel", "wrong_joint_order", "no_metadata", "nan_when_docking")
 # Joint names in Unitree SDK order: what a wrongly exported model might declare.
 SDK_JOINT_NAMES = [
     "FR_hip", "FR_thigh", "FR_calf",
@@ -181,6 +181,26 @@ def build_broken() -> dict[str, object]:
 
     # a valid network without any metadata_props
     out["no_metadata"] = himha_net.build_onnx(params, None, obs_dim, HISTORY_LEN)
+
+    # the test network, but its actions turn NaN while D (input 45) is 1: sqrt(-D) is 0 or NaN
+    from onnx import helper
+
+    m = himha_net.build_onnx(params, meta, obs_dim, HISTORY_LEN)
+    for node in m.graph.node:
+        node.output[:] = ["actions_raw" if o == himha_net.OUTPUT_ACTIONS else o for o in node.output]
+    m.graph.initializer.extend([
+        onnx.numpy_helper.from_array(np.array([45], dtype=np.int64), "nan_d_start"),
+        onnx.numpy_helper.from_array(np.array([46], dtype=np.int64), "nan_d_end"),
+        onnx.numpy_helper.from_array(np.array([1], dtype=np.int64), "nan_d_axis"),
+    ])
+    m.graph.node.extend([
+        helper.make_node("Slice", [himha_net.INPUT_NAME, "nan_d_start", "nan_d_end", "nan_d_axis"], ["nan_d"]),
+        helper.make_node("Neg", ["nan_d"], ["nan_neg_d"]),
+        helper.make_node("Sqrt", ["nan_neg_d"], ["nan_sqrt"]),
+        helper.make_node("Add", ["actions_raw", "nan_sqrt"], [himha_net.OUTPUT_ACTIONS]),
+    ])
+    onnx.checker.check_model(m, full_check=True)
+    out["nan_when_docking"] = m
     return out
 
 

@@ -1,0 +1,183 @@
+//! The robot link against the stub leg plant over real UDP on 127.0.0.1: motor-side position
+//! control converges, and every injected fault is counted while the last good state is kept.
+
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use himha::config::{FaultConfig, PlantConfig};
+use himha::plant::PlantHandle;
+use himha::robot::udp::RobotLink;
+use himha::robot::wire::{LOWCMD_LEN, LowCmd, MotorCmd};
+
+const DEFAULT_POSE: [f32; 3] = [0.0, 0.8, -1.5];
+
+fn loopback() -> SocketAddr {
+    "127.0.0.1:0".parse().unwrap()
+}
+
+fn setup() -> (PlantHandle, RobotLink) {
+    let plant = PlantHandle::spawn(&PlantConfig::default(), loopback()).unwrap();
+    let link = RobotLink::open(loopback(), plant.addr()).unwrap();
+    (plant, link)
+}
+
+fn hold_pose_frame() -> [u8; LOWCMD_LEN] {
+    let mut cmd = LowCmd::default();
+    for i in 0..12 {
+        cmd.motors[i] = MotorCmd {
+            q_rad: DEFAULT_POSE[i % 3],
+            dq_radps: 0.0,
+            kp: 80.0,
+            kd: 3.0,
+            ..MotorCmd::SDK_DEFAULT
+        };
+    }
+    let mut frame = [0u8; LOWCMD_LEN];
+    cmd.encode(&mut frame).unwrap();
+    frame
+}
+
+/// Exchanges frames at 500 Hz for `ticks` ticks.
+fn exchange(link: &mut RobotLink, frame: &[u8; LOWCMD_LEN], ticks: u32) {
+    let start = Instant::now();
+    for k in 0..ticks {
+        link.poll();
+        link.send(frame).unwrap();
+        let next = start + Duration::from_micros(2000 * (k as u64 + 1));
+        if let Some(d) = next.checked_duration_since(Instant::now()) {
+            std::thread::sleep(d);
+        }
+    }
+    std::thread::sleep(Duration::from_millis(20));
+    link.poll();
+}
+
+#[test]
+fn motor_side_gains_bring_the_joints_to_the_commanded_pose() {
+    let (plant, mut link) = setup();
+    let frame = hold_pose_frame();
+    exchange(&mut link, &frame, 1500);
+    let st = link.latest().expect("the plant answered");
+    for i in 0..12 {
+        let err = st.motors[i].q_rad - DEFAULT_POSE[i % 3];
+        assert!(err.abs() < 0.05, "joint {i}: error {err} rad");
+    }
+    assert!(link.stats().accepted > 1000, "{:?}", link.stats());
+    assert_eq!(link.stats().rejected(), 0);
+    let ps = plant.status();
+    assert_eq!(ps.rejected_commands, 0);
+    assert!(ps.commands >= 1500);
+}
+
+/// Runs 200 good exchanges, then `faults` for 200 more, and returns the link.
+fn with_fault(faults: FaultConfig) -> (RobotLink, u32, PlantHandle) {
+    let (plant, mut link) = setup();
+    let frame = hold_pose_frame();
+    exchange(&mut link, &frame, 200);
+    let good_tick = link.latest().unwrap().tick;
+    plant.set_faults(faults);
+    std::thread::sleep(Duration::from_millis(5));
+    exchange(&mut link, &frame, 200);
+    (link, good_tick, plant)
+}
+
+fn every_reply(f: impl FnOnce(&mut FaultConfig)) -> FaultConfig {
+    let mut c = FaultConfig::default();
+    f(&mut c);
+    c
+}
+
+#[test]
+fn corrupted_crc_is_counted_and_the_last_good_state_kept() {
+    let (link, good_tick, _p) = with_fault(every_reply(|f| f.corrupt_crc_probability = 1.0));
+    assert!(link.stats().bad_crc >= 150, "{:?}", link.stats());
+    let kept = link.latest().unwrap().tick;
+    assert!(kept >= good_tick && kept < good_tick + 50, "kept {kept}, good {good_tick}");
+}
+
+#[test]
+fn truncated_frames_are_counted_as_wrong_length() {
+    let (link, good_tick, _p) = with_fault(every_reply(|f| f.truncate_probability = 1.0));
+    assert!(link.stats().wrong_length >= 150, "{:?}", link.stats());
+    assert!(link.latest().unwrap().tick < good_tick + 50);
+}
+
+#[test]
+fn nan_in_a_field_is_counted_and_never_becomes_the_state() {
+    let (link, _, _p) = with_fault(every_reply(|f| f.nan_probability = 1.0));
+    assert!(link.stats().non_finite >= 150, "{:?}", link.stats());
+    assert!(link.latest().unwrap().is_finite());
+}
+
+#[test]
+fn old_firmware_frames_are_recognised_by_name() {
+    let (link, _, _p) = with_fault(every_reply(|f| f.old_firmware_probability = 1.0));
+    assert!(link.stats().old_firmware >= 150, "{:?}", link.stats());
+    let e = link.last_error().unwrap().to_string();
+    assert!(e.contains("3.1") && e.contains("684"), "{e}");
+}
+
+#[test]
+fn random_and_burst_losses_show_as_missing_replies() {
+    let (link, _, plant) = with_fault(every_reply(|f| {
+        f.loss_probability = 0.3;
+        f.burst_every = 20;
+        f.burst_length = 5;
+    }));
+    let s = link.stats();
+    let dropped = plant.status().dropped;
+    assert!(dropped >= 60, "dropped {dropped}");
+    assert_eq!(s.rejected(), 0);
+    assert!(s.accepted <= s.sent - dropped + 5, "{s:?}, dropped {dropped}");
+}
+
+#[test]
+fn a_silent_robot_sends_nothing_for_the_configured_time() {
+    let (plant, mut link) = setup();
+    let frame = hold_pose_frame();
+    plant.set_faults(every_reply(|f| {
+        f.silent_after_ms = Some(200.0);
+        f.silent_for_ms = 300.0;
+    }));
+    exchange(&mut link, &frame, 100); // 0..200 ms: answered
+    let before = link.stats().accepted;
+    exchange(&mut link, &frame, 100); // 200..400 ms: silent
+    let during = link.stats().accepted - before;
+    assert!(during < 15, "{during} states arrived while silent");
+    exchange(&mut link, &frame, 150); // answering again
+    assert!(link.stats().accepted - before - during > 80);
+    assert!(plant.status().silenced >= 80);
+}
+
+#[test]
+fn extra_delay_holds_each_reply_back() {
+    let (plant, mut link) = setup();
+    plant.set_faults(every_reply(|f| f.extra_delay_ms = 30.0));
+    let frame = hold_pose_frame();
+    link.send(&frame).unwrap();
+    let sent = Instant::now();
+    while !link.poll() {
+        assert!(sent.elapsed() < Duration::from_secs(2), "no reply at all");
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    assert!(sent.elapsed() >= Duration::from_millis(28), "{:?}", sent.elapsed());
+}
+
+#[test]
+fn garbage_from_the_robot_address_never_panics_the_link() {
+    // A socket bound where the "robot" is, sending junk of every length.
+    let robot = std::net::UdpSocket::bind(loopback()).unwrap();
+    let mut link = RobotLink::open(loopback(), robot.local_addr().unwrap()).unwrap();
+    let us = link.local_addr().unwrap();
+    for len in [0usize, 1, 10, 609, 610, 684, 770, 771, 772, 1500] {
+        robot.send_to(&vec![0xFFu8; len], us).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(20));
+    assert!(!link.poll());
+    let s = link.stats();
+    assert_eq!(s.datagrams, 10, "{s:?}");
+    assert_eq!(s.wrong_length, 8, "{s:?}");
+    assert_eq!(s.old_firmware, 1);
+    assert_eq!(s.bad_crc, 1, "771 bytes of 0xFF: right length and level, wrong CRC");
+    assert!(link.latest().is_none());
+}
