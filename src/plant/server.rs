@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use crate::config::{FaultConfig, PlantConfig};
 use crate::plant::model::{Rng, StandPlant};
 use crate::robot::wire::{
-    LOWSTATE_LEN, LowCmd, LowState, NUM_JOINTS, OLD_FIRMWARE_STATE_LEN, Remote,
+    LOWSTATE_LEN, LowCmd, LowState, MODE_SERVO, NUM_JOINTS, OLD_FIRMWARE_STATE_LEN, Remote,
 };
 
 /// Longest stretch of physics the plant catches up in one go (after a stall).
@@ -28,6 +28,8 @@ pub struct PlantStatus {
     pub tau_nm: [f64; NUM_JOINTS],
     pub last_cmd: Option<LowCmd>,
     pub commands: u64,
+    /// Commands that asked any joint for torque or position stiffness (damping alone is not).
+    pub driving_commands: u64,
     pub rejected_commands: u64,
     pub replies: u64,
     pub dropped: u64,
@@ -224,6 +226,12 @@ impl Runner {
         };
         self.plant.apply(&cmd);
         self.status.commands += 1;
+        if cmd.motors[..NUM_JOINTS]
+            .iter()
+            .any(|m| m.mode == MODE_SERVO && (m.kp != 0.0 || m.tau_nm != 0.0))
+        {
+            self.status.driving_commands += 1;
+        }
         self.status.last_cmd = Some(cmd);
         self.peer = Some(from);
         let first = *self.first_cmd_at.get_or_insert(now);

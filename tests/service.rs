@@ -1,0 +1,491 @@
+//! `himha run` against the stub plant over UDP on 127.0.0.1, driven through the CLI the way a
+//! person would: nothing moves before `stand`, stand-up reaches the default pose, docking shows
+//! in status and in D, and every supervisor trip ends in damping frames within its time.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use himha::config::{FaultConfig, PlantConfig};
+use himha::plant::{PlantHandle, PlantStatus};
+use himha::robot::wire::{Remote, buttons};
+use serde_json::Value;
+
+const BIN: &str = env!("CARGO_BIN_EXE_himha");
+const DEFAULT_POSE: [f64; 3] = [0.0, 0.8, -1.5];
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+static N: AtomicU32 = AtomicU32::new(0);
+
+struct Service {
+    plant: PlantHandle,
+    child: Option<Child>,
+    instance: String,
+    _dir: tempfile::TempDir,
+}
+
+/// Options of one test's service.
+struct Setup {
+    model: PathBuf,
+    silence_timeout_ms: f32,
+    extra_args: Vec<&'static str>,
+    extra_toml: &'static str,
+}
+
+impl Default for Setup {
+    fn default() -> Self {
+        Setup {
+            model: root().join("policies/himha_test.onnx"),
+            // Generous outside the silence test: parallel tests share two cores.
+            silence_timeout_ms: 80.0,
+            extra_args: Vec::new(),
+            extra_toml: "",
+        }
+    }
+}
+
+fn start(setup: Setup) -> Service {
+    let plant =
+        PlantHandle::spawn(&PlantConfig::default(), "127.0.0.1:0".parse().unwrap()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("test.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[policy]\nmodel = {:?}\n[safety]\nsilence_timeout_ms = {}\n[link]\nenabled = false\n{}",
+            setup.model, setup.silence_timeout_ms, setup.extra_toml
+        ),
+    )
+    .unwrap();
+    let instance = format!(
+        "svc-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    );
+    let child = Command::new(BIN)
+        .arg("run")
+        .arg("--config")
+        .arg(&cfg)
+        .args([
+            "--robot",
+            &plant.addr().to_string(),
+            "--bind",
+            "127.0.0.1:0",
+        ])
+        .args(["--instance", &instance])
+        .args(&setup.extra_args)
+        .env("HIMHA_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let s = Service {
+        plant,
+        child: Some(child),
+        instance,
+        _dir: dir,
+    };
+    s.wait(
+        "the service to talk to the robot",
+        Duration::from_secs(20),
+        |s| s.status().is_some_and(|v| v["robot_ok"] == true),
+    );
+    s
+}
+
+impl Service {
+    fn cli(&self, args: &[&str]) -> Output {
+        Command::new(BIN)
+            .args(args)
+            .args(["--instance", &self.instance])
+            .output()
+            .unwrap()
+    }
+
+    /// Runs a CLI command that must be accepted; returns its output line.
+    fn ok(&self, args: &[&str]) -> String {
+        let out = self.cli(args);
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(
+            out.status.success(),
+            "himha {args:?} failed: {text}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        text
+    }
+
+    fn status(&self) -> Option<Value> {
+        let out = self.cli(&["status", "--json"]);
+        out.status
+            .success()
+            .then(|| serde_json::from_slice(&out.stdout).unwrap())
+    }
+
+    fn must_status(&self) -> Value {
+        self.status().expect("status")
+    }
+
+    fn wait(&self, what: &str, timeout: Duration, mut cond: impl FnMut(&Service) -> bool) {
+        let start = Instant::now();
+        while !cond(self) {
+            assert!(
+                start.elapsed() < timeout,
+                "timed out waiting for {what}; status: {:?}",
+                self.status()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn stand(&self) {
+        assert!(self.ok(&["stand"]).contains("stand: mode StandUp"));
+        self.wait("stand-up to finish", Duration::from_secs(10), |s| {
+            s.must_status()["ramp_done"] == true
+        });
+    }
+
+    fn walk(&self) {
+        self.stand();
+        assert!(
+            self.ok(&["walk", "--vx", "0.2", "--for", "10"])
+                .contains("mode Locomotion")
+        );
+    }
+
+    /// Time until the plant's last command is a damping frame.
+    fn time_to_damping(&self, timeout: Duration) -> Duration {
+        let start = Instant::now();
+        loop {
+            if self.plant.status().last_cmd.is_some_and(|c| is_damping(&c)) {
+                return start.elapsed();
+            }
+            assert!(
+                start.elapsed() < timeout,
+                "no damping frames within {timeout:?}; status {:?}",
+                self.status()
+            );
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+}
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn is_damping(c: &himha::robot::wire::LowCmd) -> bool {
+    c.motors[..12]
+        .iter()
+        .all(|m| m.kp == 0.0 && m.kd > 0.0 && m.tau_nm == 0.0 && m.dq_radps == 0.0)
+}
+
+fn at_default_pose(p: &PlantStatus) -> bool {
+    (0..12).all(|i| (p.q_rad[i] - DEFAULT_POSE[i % 3]).abs() < 0.05)
+}
+
+#[test]
+fn nothing_moves_before_stand_then_stand_up_reaches_the_default_pose() {
+    let s = start(Setup::default());
+    std::thread::sleep(Duration::from_millis(800));
+    let p = s.plant.status();
+    assert!(
+        p.commands > 200,
+        "the service sends every tick: {}",
+        p.commands
+    );
+    assert_eq!(
+        p.driving_commands, 0,
+        "a frame with torque or stiffness before stand"
+    );
+    // The motors apply nothing: the legs only hang under gravity.
+    assert!(
+        p.tau_nm.iter().all(|t| *t == 0.0),
+        "motor torques {:?}",
+        p.tau_nm
+    );
+    let st = s.must_status();
+    assert_eq!(st["mode"], "Passive");
+    s.stand();
+    let p = s.plant.status();
+    assert!(at_default_pose(&p), "plant joints {:?}", p.q_rad);
+    assert_eq!(s.must_status()["mode"], "StandUp");
+}
+
+#[test]
+fn docking_on_and_off_shows_in_status_and_in_the_policy_input() {
+    let s = start(Setup::default());
+    let refused = s.cli(&["dock", "on"]);
+    assert_eq!(refused.status.code(), Some(2));
+    let text = String::from_utf8_lossy(&refused.stdout);
+    assert!(
+        text.contains("dock on refused: not allowed in mode Passive"),
+        "{text}"
+    );
+
+    s.walk();
+    assert!(
+        s.ok(&["dock", "on", "--lease", "30"])
+            .contains("dock on: mode Docking")
+    );
+    s.wait("D = 1 in the policy input", Duration::from_secs(3), |s| {
+        let v = s.must_status();
+        v["mode"] == "Docking" && v["docking"] == 1 && v["obs_docking_signal"] == 1.0
+    });
+    // Docking caps the walking speed (0.2 commanded, docking limit 0.3 here: kept).
+    let v = s.must_status();
+    assert!(
+        (v["command"][0].as_f64().unwrap() - 0.2).abs() < 1e-6,
+        "{v}"
+    );
+    assert_eq!(v["lease_valid"], true);
+
+    assert!(s.ok(&["dock", "off"]).contains("dock off: mode Locomotion"));
+    s.wait("D = 0 again", Duration::from_secs(3), |s| {
+        let v = s.must_status();
+        v["mode"] == "Locomotion" && v["docking"] == 0 && v["obs_docking_signal"] == 0.0
+    });
+    s.wait("the policy to keep stepping", Duration::from_secs(3), |s| {
+        s.must_status()["policy_steps"].as_u64().unwrap() > 10
+    });
+}
+
+#[test]
+fn an_expired_docking_lease_holds_the_posture_at_zero_velocity() {
+    let s = start(Setup::default());
+    s.walk();
+    s.ok(&["dock", "on", "--lease", "0.3"]);
+    s.wait("the lease to expire", Duration::from_secs(3), |s| {
+        s.must_status()["lease_expired"] == true
+    });
+    let v = s.must_status();
+    assert_eq!(v["mode"], "Docking", "expiry keeps the level posture");
+    assert_eq!(v["command"], serde_json::json!([0.0, 0.0, 0.0]));
+    // A refresh makes it valid again; "off" returns to walking.
+    s.ok(&["dock", "on", "--lease", "5"]);
+    assert_eq!(s.must_status()["lease_valid"], true);
+    s.ok(&["dock", "off"]);
+}
+
+#[test]
+fn velocity_commands_are_limited_and_time_out_to_zero() {
+    let s = start(Setup::default());
+    s.stand();
+    s.ok(&[
+        "walk", "--vx", "5", "--vy", "-0.2", "--wz", "0.4", "--for", "0.6",
+    ]);
+    let v = s.must_status();
+    assert_eq!(v["command"][0], 1.0, "clamped to command.max_vx_mps: {v}");
+    assert!((v["command"][1].as_f64().unwrap() + 0.2).abs() < 1e-6);
+    s.wait("the command to lapse", Duration::from_secs(3), |s| {
+        s.must_status()["command"] == serde_json::json!([0.0, 0.0, 0.0])
+    });
+    assert_eq!(s.must_status()["mode"], "Locomotion");
+}
+
+fn trip_test(
+    setup: Setup,
+    inject: impl FnOnce(&Service),
+    cause: &str,
+    within: Duration,
+) -> Service {
+    let s = start(setup);
+    s.walk();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(!is_damping(&s.plant.status().last_cmd.unwrap()));
+    inject(&s);
+    let t = s.time_to_damping(Duration::from_secs(2));
+    assert!(
+        t <= within,
+        "{cause}: damping after {t:?}, allowed {within:?}"
+    );
+    s.wait("the trip to show", Duration::from_secs(2), |s| {
+        let v = s.must_status();
+        v["trip"] == cause && v["mode"] == "Damping"
+    });
+    // Latched: the robot does not stand while the trip stands.
+    let out = s.cli(&["stand"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("latched"));
+    s
+}
+
+#[test]
+fn robot_silence_trips_to_damping_within_the_timeout() {
+    let s = trip_test(
+        Setup {
+            silence_timeout_ms: 50.0,
+            ..Setup::default()
+        },
+        |s| {
+            s.plant.set_faults(FaultConfig {
+                silent_after_ms: Some(0.0),
+                silent_for_ms: 1e9,
+                ..FaultConfig::default()
+            })
+        },
+        "silence",
+        // The timeout + one tick + the test's own polling on a shared machine.
+        Duration::from_millis(100),
+    );
+    let out = s.cli(&["clear"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("still silent"));
+    s.plant.set_faults(FaultConfig::default());
+    s.wait("the robot to answer", Duration::from_secs(2), |s| {
+        s.must_status()["robot_ok"] == true
+    });
+    s.ok(&["clear"]);
+    s.stand();
+}
+
+#[test]
+fn a_fall_trips_to_damping() {
+    let s = trip_test(
+        Setup::default(),
+        |s| s.plant.set_tilt_deg(0.0, 60.0),
+        "fall",
+        Duration::from_millis(40),
+    );
+    let out = s.cli(&["clear"]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("still tilted"));
+    s.plant.set_tilt_deg(0.0, 0.0);
+    std::thread::sleep(Duration::from_millis(50));
+    s.ok(&["clear"]);
+    assert_eq!(
+        s.must_status()["mode"],
+        "Damping",
+        "clearing does not move the robot"
+    );
+}
+
+#[test]
+fn a_joint_outside_its_limits_trips_to_damping() {
+    let s = trip_test(
+        Setup::default(),
+        |s| s.plant.hold_joint(2, Some(-0.3)),
+        "joint-limit",
+        Duration::from_millis(40),
+    );
+    assert_eq!(s.must_status()["trip_joint"], "FR_calf");
+}
+
+#[test]
+fn a_policy_nan_trips_to_damping_and_never_reaches_the_wire() {
+    let s = trip_test(
+        Setup {
+            model: root().join("tests/fixtures/nan_when_docking.onnx"),
+            ..Setup::default()
+        },
+        |s| {
+            s.ok(&["dock", "on", "--lease", "10"]);
+        },
+        "non-finite",
+        Duration::from_millis(60),
+    );
+    let p = s.plant.status();
+    assert_eq!(p.rejected_commands, 0, "every frame decoded");
+    let c = p.last_cmd.unwrap();
+    assert!(
+        c.motors
+            .iter()
+            .all(|m| m.q_rad.is_finite() && m.tau_nm.is_finite())
+    );
+}
+
+#[test]
+fn the_remote_estop_trips_to_damping() {
+    trip_test(
+        Setup::default(),
+        |s| {
+            s.plant.set_remote(Remote {
+                buttons: buttons::L2 | buttons::B,
+                ..Remote::default()
+            })
+        },
+        "remote-estop",
+        Duration::from_millis(40),
+    );
+}
+
+#[test]
+fn the_cli_estop_trips_to_damping() {
+    trip_test(
+        Setup::default(),
+        |s| {
+            assert!(s.ok(&["damp"]).contains("damp: mode Damping"));
+        },
+        "cli-estop",
+        Duration::from_millis(500),
+    );
+}
+
+#[test]
+fn dry_run_sends_only_damping_frames() {
+    let s = start(Setup {
+        extra_args: vec!["--dry-run"],
+        ..Setup::default()
+    });
+    s.stand();
+    s.ok(&["walk", "--vx", "0.3"]);
+    std::thread::sleep(Duration::from_millis(300));
+    let p = s.plant.status();
+    assert_eq!(p.driving_commands, 0);
+    assert!(is_damping(&p.last_cmd.unwrap()));
+    assert_eq!(s.must_status()["dry_run"], true);
+}
+
+#[test]
+fn sigterm_ends_in_damping_and_a_clean_exit() {
+    let mut s = start(Setup::default());
+    s.stand();
+    let child = s.child.take().unwrap();
+    // SAFETY: plain kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("himha run summary"));
+    assert!(is_damping(&s.plant.status().last_cmd.unwrap()));
+}
+
+#[test]
+fn cli_without_a_service_says_so_and_fails() {
+    let out = Command::new(BIN)
+        .args([
+            "status",
+            "--instance",
+            &format!("nobody-{}", std::process::id()),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no himha service is running"));
+}
+
+#[test]
+fn a_bad_config_is_refused_with_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bad.toml");
+    std::fs::write(&p, "[safety]\nsilence_timeout_ms = 0\nmax_tilt = 3\n").unwrap();
+    let out = Command::new(BIN)
+        .args(["run", "--config"])
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("bad.toml") && e.contains("max_tilt"), "{e}");
+    let _ = Path::new(&p);
+}
