@@ -49,8 +49,10 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn steady_state_ticks_allocate_nothing() {
-    let mut cfg = Config::default();
-    cfg.base_dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config");
+    let mut cfg = Config {
+        base_dir: std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config"),
+        ..Config::default()
+    };
     cfg.safety.silence_timeout_ms = 200.0;
     cfg.modes.stand_duration_s = 0.5;
     let plant = PlantHandle::spawn(&cfg.plant, "127.0.0.1:0".parse().unwrap()).unwrap();

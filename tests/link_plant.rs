@@ -92,7 +92,10 @@ fn corrupted_crc_is_counted_and_the_last_good_state_kept() {
     let (link, good_tick, _p) = with_fault(every_reply(|f| f.corrupt_crc_probability = 1.0));
     assert!(link.stats().bad_crc >= 150, "{:?}", link.stats());
     let kept = link.latest().unwrap().tick;
-    assert!(kept >= good_tick && kept < good_tick + 50, "kept {kept}, good {good_tick}");
+    assert!(
+        kept >= good_tick && kept < good_tick + 50,
+        "kept {kept}, good {good_tick}"
+    );
 }
 
 #[test]
@@ -128,7 +131,10 @@ fn random_and_burst_losses_show_as_missing_replies() {
     let dropped = plant.status().dropped;
     assert!(dropped >= 60, "dropped {dropped}");
     assert_eq!(s.rejected(), 0);
-    assert!(s.accepted <= s.sent - dropped + 5, "{s:?}, dropped {dropped}");
+    assert!(
+        s.accepted <= s.sent - dropped + 5,
+        "{s:?}, dropped {dropped}"
+    );
 }
 
 #[test]
@@ -160,7 +166,11 @@ fn extra_delay_holds_each_reply_back() {
         assert!(sent.elapsed() < Duration::from_secs(2), "no reply at all");
         std::thread::sleep(Duration::from_micros(200));
     }
-    assert!(sent.elapsed() >= Duration::from_millis(28), "{:?}", sent.elapsed());
+    assert!(
+        sent.elapsed() >= Duration::from_millis(28),
+        "{:?}",
+        sent.elapsed()
+    );
 }
 
 #[test]
@@ -178,6 +188,9 @@ fn garbage_from_the_robot_address_never_panics_the_link() {
     assert_eq!(s.datagrams, 10, "{s:?}");
     assert_eq!(s.wrong_length, 8, "{s:?}");
     assert_eq!(s.old_firmware, 1);
-    assert_eq!(s.bad_crc, 1, "771 bytes of 0xFF: right length and level, wrong CRC");
+    assert_eq!(
+        s.bad_crc, 1,
+        "771 bytes of 0xFF: right length and level, wrong CRC"
+    );
     assert!(link.latest().is_none());
 }

@@ -31,9 +31,10 @@ fn floats(v: &Value) -> Vec<f32> {
 }
 
 fn cfg() -> Config {
-    let mut c = Config::default();
-    c.base_dir = root().join("config");
-    c
+    Config {
+        base_dir: root().join("config"),
+        ..Config::default()
+    }
 }
 
 fn check_golden(model: &Path, golden: &Path) {
@@ -46,8 +47,16 @@ fn check_golden(model: &Path, golden: &Path) {
         assert_eq!(obs.len(), contract.obs_dim * contract.history_len);
         let (mut a, mut v) = ([0f32; 12], [0f32; 3]);
         policy.infer(&obs, &mut a, &mut v).unwrap();
-        for (got, want) in a.iter().chain(&v).zip(floats(&case["actions"]).iter().chain(&floats(&case["est_vel"]))) {
-            assert!((got - want).abs() <= 1e-5, "{}: got {got}, want {want}", case["name"]);
+        for (got, want) in a.iter().chain(&v).zip(
+            floats(&case["actions"])
+                .iter()
+                .chain(&floats(&case["est_vel"])),
+        ) {
+            assert!(
+                (got - want).abs() <= 1e-5,
+                "{}: got {got}, want {want}",
+                case["name"]
+            );
         }
     }
 }
@@ -64,13 +73,20 @@ fn himha_test_policy_matches_numpy_golden_vectors() {
 fn himloco_policy_without_docking_signal_matches_its_golden_vectors() {
     let (_, contract) = OnnxPolicy::load(&fixture("himloco_test.onnx"), &cfg()).unwrap();
     assert_eq!((contract.obs_dim, contract.with_docking), (45, false));
-    check_golden(&fixture("himloco_test.onnx"), &fixture("himloco_test_golden.json"));
+    check_golden(
+        &fixture("himloco_test.onnx"),
+        &fixture("himloco_test_golden.json"),
+    );
 }
 
 #[test]
 fn observation_history_matches_the_numpy_reference() {
     let f = json(&fixture("obs_sequence.json"));
-    let default_policy = Policy::<f32>(floats(&f["default_joint_pos_rad_policy"]).try_into().unwrap());
+    let default_policy = Policy::<f32>(
+        floats(&f["default_joint_pos_rad_policy"])
+            .try_into()
+            .unwrap(),
+    );
     let map_v: Vec<usize> = f["sdk_to_policy"]
         .as_array()
         .unwrap()
@@ -107,7 +123,9 @@ fn observation_history_matches_the_numpy_reference() {
                 dq_radps: Sdk(floats(&step["dq_sdk"]).try_into().unwrap()),
             };
             let cmd: [f32; 3] = floats(&step["command"]).try_into().unwrap();
-            let got = b.push(&input, cmd, step["docking"].as_u64().unwrap() == 1).to_vec();
+            let got = b
+                .push(&input, cmd, step["docking"].as_u64().unwrap() == 1)
+                .to_vec();
             let want = floats(&step["expected_history"]);
             assert_eq!(got.len(), want.len());
             for (i, (g, w)) in got.iter().zip(&want).enumerate() {
@@ -153,7 +171,10 @@ fn a_model_whose_joint_order_contradicts_the_config_is_refused() {
     let e = load_err(&fixture("wrong_joint_order.onnx"), &cfg());
     assert!(e.contains("joint order"), "{e}");
     assert!(e.contains("FR_hip") && e.contains("FL_hip"), "{e}");
-    assert!(e.contains("joints.sdk_index_of_policy"), "names the config key: {e}");
+    assert!(
+        e.contains("joints.sdk_index_of_policy"),
+        "names the config key: {e}"
+    );
 }
 
 #[test]
@@ -198,14 +219,22 @@ fn a_network_that_outputs_nan_is_caught_before_its_targets_change() {
     };
     let ok = *runner.step(&input, [0.0; 3], false).unwrap();
     assert!(ok.q_target.0.iter().all(|q| q.is_finite()));
-    assert_eq!(runner.step(&input, [0.0; 3], true).unwrap_err(), InferError::NonFinite);
-    assert_eq!(runner.last().q_target, ok.q_target, "targets keep the last good step");
+    assert_eq!(
+        runner.step(&input, [0.0; 3], true).unwrap_err(),
+        InferError::NonFinite
+    );
+    assert_eq!(
+        runner.last().q_target,
+        ok.q_target,
+        "targets keep the last good step"
+    );
 }
 
 #[test]
 fn the_pipeline_divides_the_velocity_estimate_into_metres_per_second() {
     let c = cfg();
-    let (mut engine, contract) = OnnxPolicy::load(&root().join("policies/himha_test.onnx"), &c).unwrap();
+    let (mut engine, contract) =
+        OnnxPolicy::load(&root().join("policies/himha_test.onnx"), &c).unwrap();
     let input = ObsInput {
         quaternion_wxyz: [0.99, 0.0, 0.14, 0.0],
         gyroscope_radps: [0.1, -0.2, 0.05],
@@ -222,13 +251,19 @@ fn the_pipeline_divides_the_velocity_estimate_into_metres_per_second() {
         HistoryStart::Zeros,
     );
     let (mut a, mut v) = ([0f32; 12], [0f32; 3]);
-    engine.infer(b.push(&input, [0.3, 0.0, 0.0], true), &mut a, &mut v).unwrap();
-    let (engine, contract) = OnnxPolicy::load(&root().join("policies/himha_test.onnx"), &c).unwrap();
+    engine
+        .infer(b.push(&input, [0.3, 0.0, 0.0], true), &mut a, &mut v)
+        .unwrap();
+    let (engine, contract) =
+        OnnxPolicy::load(&root().join("policies/himha_test.onnx"), &c).unwrap();
     let mut runner = PolicyRunner::new(engine, contract, &c);
     let out = *runner.step(&input, [0.3, 0.0, 0.0], true).unwrap();
-    for k in 0..3 {
-        assert!((out.est_vel_mps[k] - v[k] / 2.0).abs() < 1e-6);
+    for (mps, raw) in out.est_vel_mps.iter().zip(v) {
+        assert!((mps - raw / 2.0).abs() < 1e-6);
     }
     // q_target = default + 0.5 * action, through the permutation (FL thigh = SDK 4 = policy 1).
-    assert!((out.q_target.0[4] - (0.8 + 0.5 * a[1].clamp(-100.0, 100.0)).clamp(-0.524, 3.927)).abs() < 1e-6);
+    assert!(
+        (out.q_target.0[4] - (0.8 + 0.5 * a[1].clamp(-100.0, 100.0)).clamp(-0.524, 3.927)).abs()
+            < 1e-6
+    );
 }
