@@ -1,2 +1,105 @@
-//! Placeholder until the benchmark lands.
-fn main() {}
+//! The service loop against the stub plant on loopback, standing, walking and docking with the
+//! HIM-HA test network: tick compute time, period jitter and late ticks.
+//! `HIMHA_BENCH_SECONDS` sets the length (default 60 s).
+
+mod common;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use himha::config::Config;
+use himha::control::service::{ServiceOptions, run_service};
+use himha::ipc::service as ipcsvc;
+use himha::ipc::types::{CommandMsg, kind};
+use himha::plant::PlantHandle;
+
+fn main() {
+    let seconds: f64 = std::env::var("HIMHA_BENCH_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(60.0);
+    let mut cfg =
+        Config::load(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml")).unwrap();
+    cfg.link.enabled = false;
+    cfg.ipc.instance = format!("bench-loop-{}", std::process::id());
+    cfg.robot.bind = "127.0.0.1:0".parse().unwrap();
+    let plant = PlantHandle::spawn(&cfg.plant, "127.0.0.1:0".parse().unwrap()).unwrap();
+    cfg.robot.address = plant.addr();
+    println!(
+        "control loop, {seconds} s at {} Hz, on {}",
+        cfg.control_loop.rate_hz,
+        common::machine()
+    );
+
+    let instance = cfg.ipc.instance.clone();
+    let driver = std::thread::spawn(move || {
+        let start = Instant::now();
+        let node = ipcsvc::node(&instance, "bench_driver").unwrap();
+        let client = loop {
+            match ipcsvc::command_client(&node, &instance) {
+                Ok(c) => break c,
+                Err(_) if start.elapsed() < Duration::from_secs(10) => {
+                    std::thread::sleep(Duration::from_millis(20))
+                }
+                Err(e) => panic!("{e}"),
+            }
+        };
+        let send = |k: u32, args: [f32; 4]| {
+            let msg = CommandMsg {
+                kind: k,
+                source: 0,
+                args,
+            };
+            ipcsvc::call(&client, &instance, msg, Duration::from_secs(1)).unwrap()
+        };
+        std::thread::sleep(Duration::from_millis(300));
+        send(kind::STAND, [0.0; 4]);
+        std::thread::sleep(Duration::from_millis(2500));
+        send(kind::WALK, [0.3, 0.0, 0.1, 3600.0]);
+        // Half walking, half docking (lease refreshed).
+        let t_dock = start.elapsed().as_secs_f64() + (seconds - 3.0) / 2.0;
+        while start.elapsed().as_secs_f64() < seconds - 0.5 {
+            if start.elapsed().as_secs_f64() > t_dock {
+                send(kind::DOCK_ON, [2.0, 0.0, 0.0, 0.0]);
+            }
+            std::thread::sleep(Duration::from_millis(300));
+        }
+    });
+    let summary = run_service(
+        &cfg,
+        ServiceOptions {
+            instance: cfg.ipc.instance.clone(),
+            duration: Some(Duration::from_secs_f64(seconds)),
+            stop: Arc::new(AtomicBool::new(false)),
+        },
+    )
+    .unwrap();
+    driver.join().unwrap();
+    let c = summary.counters;
+    let show = |name: &str, p: &himha::control::stats::Percentiles| {
+        println!(
+            "{name:<24} p50 {:>7.1} us  p99 {:>7.1} us  p99.9 {:>7.1} us  max {:>8.1} us  (n = {})",
+            p.p50_us, p.p99_us, p.p999_us, p.max_us, p.count
+        );
+    };
+    show("tick compute", &summary.compute);
+    show("period", &summary.period);
+    show("|period - 2000 us|", &summary.jitter);
+    println!(
+        "ticks {}, late ticks {} ({:.3} %), overruns {}, snapshots dropped {}, policy steps {}, final mode {}",
+        c.ticks,
+        c.late_ticks,
+        100.0 * c.late_ticks as f64 / c.ticks.max(1) as f64,
+        c.overruns,
+        c.snapshots_dropped,
+        summary.last.policy_steps,
+        himha::control::Mode::from_u8(summary.last.mode).map_or("?", |m| m.name()),
+    );
+    assert_eq!(
+        summary.last.trip_cause, 0,
+        "the run tripped: {:?}",
+        summary.events
+    );
+}

@@ -312,3 +312,29 @@ fn replay_refuses_a_file_that_is_not_whole_frames() {
         "{err}"
     );
 }
+
+#[test]
+fn a_missing_onnx_runtime_says_what_to_do() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("frames.bin");
+    std::fs::write(&f, recorded_frames().concat()).unwrap();
+    let out = Command::new(BIN)
+        .args([
+            "replay",
+            "--config",
+            p(&root().join("config/sim.toml")),
+            "--frames",
+            p(&f),
+        ])
+        .args(["--out", p(&dir.path().join("o.jsonl"))])
+        .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("ONNX Runtime is not available"), "{err}");
+    assert!(
+        err.contains("ORT_DYLIB_PATH") && err.contains("pip download onnxruntime==1.32.0"),
+        "{err}"
+    );
+}

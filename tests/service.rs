@@ -489,3 +489,34 @@ fn a_bad_config_is_refused_with_file_and_key() {
     assert!(e.contains("bad.toml") && e.contains("max_tilt"), "{e}");
     let _ = Path::new(&p);
 }
+
+#[test]
+fn the_remote_sticks_drive_the_velocity_command_while_deflected() {
+    let s = start(Setup::default());
+    s.walk();
+    s.plant.set_remote(Remote {
+        ly: 0.5,
+        rx: -0.5,
+        ..Remote::default()
+    });
+    s.wait("the sticks to take over", Duration::from_secs(2), |s| {
+        let v = s.must_status();
+        (v["command"][0].as_f64().unwrap() - 0.5).abs() < 1e-6
+            && (v["command"][2].as_f64().unwrap() - 0.5).abs() < 1e-6
+    });
+    s.ok(&["dock", "on", "--lease", "10"]);
+    s.wait(
+        "docking limits on the sticks",
+        Duration::from_secs(2),
+        |s| {
+            let v = s.must_status();
+            // Half deflection of the docking limits (0.3 m/s, 0.2 rad/s).
+            (v["command"][0].as_f64().unwrap() - 0.15).abs() < 1e-6
+                && (v["command"][2].as_f64().unwrap() - 0.1).abs() < 1e-6
+        },
+    );
+    s.plant.set_remote(Remote::default());
+    s.wait("the CLI command back", Duration::from_secs(2), |s| {
+        (s.must_status()["command"][0].as_f64().unwrap() - 0.2).abs() < 1e-6
+    });
+}

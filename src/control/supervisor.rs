@@ -325,3 +325,74 @@ impl Supervisor {
         SafeCmd(*proposal)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(f: impl FnOnce(&mut LowState)) -> LowState {
+        let mut st = LowState::default();
+        for (i, m) in st.motors[..NUM_JOINTS].iter_mut().enumerate() {
+            m.q_rad = [0.0, 0.8, -1.5][i % 3];
+        }
+        f(&mut st);
+        st
+    }
+
+    #[test]
+    fn power_protect_trips_after_the_counter_passes_its_limit() {
+        let mut s = Supervisor::new(&Config::default());
+        let hot = state(|st| {
+            for m in st.motors[..NUM_JOINTS].iter_mut() {
+                m.tau_est_nm = 30.0;
+                m.dq_radps = 5.0; // 12 x 150 W = 1800 W
+            }
+        });
+        for tick in 0..5 {
+            s.check(tick, true, Some(&hot), 0.0);
+            assert!(
+                s.latched().is_none(),
+                "tick {tick}: a short burst is allowed"
+            );
+        }
+        s.check(5, true, Some(&hot), 0.0);
+        let t = s.latched().expect("tripped");
+        assert_eq!(t.cause, TripCause::Power);
+        assert!((t.value - 1800.0).abs() < 1.0);
+        assert!(s.approve(6, &LowCmd::default()).is_damping());
+    }
+
+    #[test]
+    fn power_bursts_that_cool_down_do_not_trip() {
+        let mut s = Supervisor::new(&Config::default());
+        let hot = state(|st| st.motors[0].tau_est_nm = 30.0);
+        let hot = state(|st| {
+            *st = hot;
+            st.motors[0].dq_radps = 40.0;
+        });
+        let cool = state(|_| {});
+        for tick in 0..1000 {
+            let st = if tick % 2 == 0 { &hot } else { &cool };
+            s.check(tick, true, Some(st), 0.0);
+        }
+        assert!(s.latched().is_none());
+    }
+
+    #[test]
+    fn checks_other_than_the_estop_wait_for_a_moving_mode() {
+        let mut s = Supervisor::new(&Config::default());
+        let fallen = state(|st| st.imu.quaternion_wxyz = [0.7071, 0.7071, 0.0, 0.0]);
+        s.check(0, false, Some(&fallen), 10.0);
+        assert!(
+            s.latched().is_none(),
+            "Passive on a fallen robot: nothing to stop"
+        );
+        s.check(1, true, Some(&fallen), 0.0);
+        assert_eq!(s.latched().unwrap().cause, TripCause::Fall);
+        assert!(matches!(
+            s.clear(Some(&fallen), 0.0),
+            Err(ClearRefusal::Tilted { .. })
+        ));
+        assert!(s.clear(Some(&state(|_| {})), 0.0).is_ok());
+    }
+}

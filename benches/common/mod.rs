@@ -1,0 +1,47 @@
+//! A small timing harness: runs a closure in batches, reports per-call percentiles and the
+//! machine the numbers came from.
+
+use std::time::Instant;
+
+/// The CPU model and core count, for quoting figures with their machine.
+pub fn machine() -> String {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = cpuinfo
+        .lines()
+        .find_map(|l| l.strip_prefix("model name"))
+        .map(|l| l.trim_start_matches([' ', '\t', ':']).to_owned())
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{model}, {cores} cores")
+}
+
+/// Percentiles of a set of durations (ns).
+pub fn percentiles(mut ns: Vec<f64>) -> (f64, f64, f64, f64) {
+    ns.sort_by(f64::total_cmp);
+    let at = |q: f64| ns[((ns.len() as f64 * q) as usize).min(ns.len() - 1)];
+    (at(0.5), at(0.99), at(0.999), *ns.last().unwrap())
+}
+
+/// Times `f` in `samples` batches of `batch` calls; prints ns per call.
+#[allow(dead_code)]
+pub fn bench(name: &str, samples: usize, batch: usize, mut f: impl FnMut()) {
+    for _ in 0..batch * 10 {
+        f();
+    }
+    let mut per_call = Vec::with_capacity(samples);
+    for _ in 0..samples {
+        let t = Instant::now();
+        for _ in 0..batch {
+            f();
+        }
+        per_call.push(t.elapsed().as_nanos() as f64 / batch as f64);
+    }
+    let (p50, p99, p999, max) = percentiles(per_call);
+    println!(
+        "{name:<40} p50 {:>9.3} us  p99 {:>9.3} us  p99.9 {:>9.3} us  max {:>9.3} us  ({samples} x {batch} calls)",
+        p50 / 1e3,
+        p99 / 1e3,
+        p999 / 1e3,
+        max / 1e3
+    );
+}
