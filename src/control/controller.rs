@@ -219,6 +219,9 @@ pub struct Controller<E> {
     supervisor: Supervisor,
     policy: PolicyRunner<E>,
     policy_ran: bool,
+    /// Ticks since the policy history was last reset: the policy runs when it is a multiple of
+    /// the decimation, so Locomotion <-> Docking keeps the 50 Hz cadence.
+    policy_ticks: u64,
     /// CLI / link velocity command and the tick it lapses.
     velocity: [f32; 3],
     velocity_until: u64,
@@ -261,6 +264,7 @@ impl<E: PolicyEngine> Controller<E> {
             supervisor: Supervisor::new(cfg),
             policy: PolicyRunner::new(engine, contract, cfg),
             policy_ran: false,
+            policy_ticks: 0,
             velocity: [0.0; 3],
             velocity_until: 0,
             command: [0.0; 3],
@@ -380,7 +384,7 @@ impl<E: PolicyEngine> Controller<E> {
                 match self.mode {
                     Mode::StandUp if !self.ramp_done() => return Err(Refusal::StandNotDone),
                     Mode::StandUp => {
-                        self.policy.reset();
+                        self.restart_policy();
                         self.enter(Mode::Locomotion);
                     }
                     Mode::Locomotion | Mode::Docking => {}
@@ -394,7 +398,7 @@ impl<E: PolicyEngine> Controller<E> {
                 match self.mode {
                     Mode::StandUp if !self.ramp_done() => return Err(Refusal::StandNotDone),
                     Mode::StandUp => {
-                        self.policy.reset();
+                        self.restart_policy();
                         self.enter(Mode::Docking);
                     }
                     Mode::Locomotion => self.enter(Mode::Docking),
@@ -474,9 +478,10 @@ impl<E: PolicyEngine> Controller<E> {
             }
             Mode::Locomotion | Mode::Docking => {
                 self.update_command(st);
-                if self.mode_ticks.is_multiple_of(self.decimation) || !self.policy_ran_once() {
+                if self.policy_ticks.is_multiple_of(self.decimation) {
                     self.run_policy(st);
                 }
+                self.policy_ticks += 1;
                 match self.pd {
                     PdMode::Host => {
                         let tau = pd_torques(
@@ -498,8 +503,10 @@ impl<E: PolicyEngine> Controller<E> {
         }
     }
 
-    fn policy_ran_once(&self) -> bool {
-        self.policy.last().steps > 0
+    /// A fresh history (zeros, as in training) and the 50 Hz cadence from this tick.
+    fn restart_policy(&mut self) {
+        self.policy.reset();
+        self.policy_ticks = 0;
     }
 
     fn motor_pd(&mut self, kp: f32, kd: f32) {
