@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use himha::config::{FaultConfig, PlantConfig};
@@ -20,8 +21,11 @@ fn root() -> PathBuf {
 }
 
 static N: AtomicU32 = AtomicU32::new(0);
+/// One service at a time: each runs a 500 Hz loop, and two cores are all a CI machine has.
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 struct Service {
+    _turn: MutexGuard<'static, ()>,
     plant: PlantHandle,
     child: Option<Child>,
     instance: String,
@@ -49,6 +53,7 @@ impl Default for Setup {
 }
 
 fn start(setup: Setup) -> Service {
+    let turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let plant =
         PlantHandle::spawn(&PlantConfig::default(), "127.0.0.1:0".parse().unwrap()).unwrap();
     let dir = tempfile::tempdir().unwrap();
@@ -84,6 +89,7 @@ fn start(setup: Setup) -> Service {
         .spawn()
         .unwrap();
     let s = Service {
+        _turn: turn,
         plant,
         child: Some(child),
         instance,
@@ -175,7 +181,14 @@ impl Service {
 
 impl Drop for Service {
     fn drop(&mut self) {
+        // SIGTERM first, so the service ends in damping and releases its shared memory.
         if let Some(mut c) = self.child.take() {
+            // SAFETY: plain kill(2) on our own child.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+            let deadline = Instant::now() + Duration::from_secs(3);
+            while c.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(10));
+            }
             let _ = c.kill();
             let _ = c.wait();
         }
