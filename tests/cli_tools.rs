@@ -338,3 +338,45 @@ fn a_missing_onnx_runtime_says_what_to_do() {
         "{err}"
     );
 }
+
+#[test]
+fn himha_plant_answers_commands_as_the_robot_would() {
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let addr = format!("127.0.0.1:{port}");
+    let mut child = Command::new(BIN)
+        .args([
+            "plant",
+            "--config",
+            p(&root().join("config/sim.toml")),
+            "--bind",
+            &addr,
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut link =
+        himha::robot::udp::RobotLink::open("127.0.0.1:0".parse().unwrap(), addr.parse().unwrap())
+            .unwrap();
+    let mut frame = [0u8; himha::robot::wire::LOWCMD_LEN];
+    LowCmd::default().encode(&mut frame).unwrap();
+    let start = std::time::Instant::now();
+    while link.stats().accepted < 20 && start.elapsed() < std::time::Duration::from_secs(10) {
+        let _ = link.send(&frame);
+        std::thread::sleep(std::time::Duration::from_millis(2));
+        link.poll();
+    }
+    assert!(link.stats().accepted >= 20, "{:?}", link.stats());
+    // The sim stand is pitched 15 degrees: the IMU says so.
+    let rpy = link.latest().unwrap().imu.rpy_rad;
+    assert!((rpy[1] - 15f32.to_radians()).abs() < 1e-4, "{rpy:?}");
+    // SAFETY: plain kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("commands"));
+}
