@@ -387,7 +387,10 @@ fn options(cfg: &Config, duration_s: Option<f64>) -> ServiceOptions {
     }
 }
 
-type LinkThread = (Arc<AtomicBool>, std::thread::JoinHandle<himha::link::LinkReport>);
+type LinkThread = (
+    Arc<AtomicBool>,
+    std::thread::JoinHandle<himha::link::LinkReport>,
+);
 
 /// Starts the UAV link beside the service when the configuration enables it.
 fn start_link(cfg: &Config) -> Result<Option<LinkThread>> {
