@@ -33,7 +33,7 @@ fn main() {
         k += 1;
         input.gyroscope_radps[0] = (k % 100) as f32 * 1e-3;
         let out = *runner
-            .step(black_box(&input), [0.3, 0.0, 0.1], k % 2 == 0)
+            .step(black_box(&input), [0.3, 0.0, 0.1], k.is_multiple_of(2))
             .unwrap();
         black_box(pd_torques(
             &out.q_target,

@@ -37,6 +37,7 @@ pub struct Config {
     pub ipc: IpcConfig,
     pub link: LinkConfig,
     pub plant: PlantConfig,
+    pub record: RecordConfig,
     /// The directory relative paths in this file are resolved against (not a key).
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -221,6 +222,11 @@ pub struct LinkConfig {
     pub zenoh_config: Option<PathBuf>,
     /// Frame id written in ROS message headers.
     pub frame_id: String,
+    /// Status rate outside docking (0 = status only while docking or `publish_always`).
+    pub status_idle_rate_hz: f32,
+    /// Status encoding: "json" (plain JSON text) or "ros_string" (the same JSON inside a
+    /// CDR `std_msgs/msg/String`, for ROS 2 UAVs behind zenoh-bridge-ros2dds).
+    pub status_format: String,
 }
 
 /// The stub leg plant: an Aliengo hanging on a test stand.
@@ -241,6 +247,30 @@ pub struct PlantConfig {
     pub initial_pose_rad: PerJoint,
     pub seed: u64,
     pub faults: FaultConfig,
+}
+
+/// The flight recorder (`himha record`; started by `himha run` when enabled).
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordConfig {
+    /// Start the recorder with `himha run`.
+    pub enabled: bool,
+    /// Where recordings go, relative to this file.
+    pub dir: PathBuf,
+    /// Start a new file beyond this size.
+    pub max_file_size_mb: f64,
+    /// Start a new file after this long.
+    pub max_file_duration_s: f64,
+    /// A chunk is written when it holds this much (before compression) ...
+    pub chunk_size_kb: u32,
+    /// ... or when it is this old: the most a killed recorder loses.
+    pub chunk_interval_s: f64,
+    /// "lz4" or "none".
+    pub compression: String,
+    /// States the recorder's IPC queue holds (512 = 1 s at 500 Hz) before the oldest are dropped.
+    pub queue_samples: usize,
+    /// Niceness of the recorder thread (0..19), so it yields to the loop.
+    pub nice: i32,
 }
 
 /// Faults the stub plant can inject, each off by default.
@@ -275,6 +305,7 @@ impl Default for Config {
             ipc: IpcConfig::default(),
             link: LinkConfig::default(),
             plant: PlantConfig::default(),
+            record: RecordConfig::default(),
             base_dir: PathBuf::from("."),
         }
     }
@@ -467,6 +498,8 @@ impl Default for LinkConfig {
             calm_bound: 0.15,
             zenoh_config: None,
             frame_id: "quadruped_imu".into(),
+            status_idle_rate_hz: 2.0,
+            status_format: "json".into(),
         }
     }
 }
@@ -484,6 +517,22 @@ impl Default for PlantConfig {
             initial_pose_rad: PerJoint::new(0.0, 0.0, -0.7),
             seed: 1,
             faults: FaultConfig::default(),
+        }
+    }
+}
+
+impl Default for RecordConfig {
+    fn default() -> Self {
+        RecordConfig {
+            enabled: false,
+            dir: PathBuf::from("../recordings"),
+            max_file_size_mb: 512.0,
+            max_file_duration_s: 600.0,
+            chunk_size_kb: 1024,
+            chunk_interval_s: 0.5,
+            compression: "lz4".into(),
+            queue_samples: 512,
+            nice: 10,
         }
     }
 }
@@ -762,6 +811,33 @@ impl Config {
         p.range("link.publish_rate_hz", k.publish_rate_hz as f64, 1.0, 500.0);
         p.range("link.calm_window_s", k.calm_window_s as f64, 0.05, 60.0);
         p.range("link.calm_bound", k.calm_bound as f64, 0.0, 100.0);
+        p.range(
+            "link.status_idle_rate_hz",
+            k.status_idle_rate_hz as f64,
+            0.0,
+            k.publish_rate_hz as f64,
+        );
+        if k.status_format != "json" && k.status_format != "ros_string" {
+            p.push(format!(
+                "link.status_format = {:?} must be \"json\" or \"ros_string\"",
+                k.status_format
+            ));
+        }
+        if k.mode == "client" && k.connect.is_empty() {
+            p.push("link.mode = \"client\" needs link.connect (the router's endpoint)".into());
+        }
+        for (key, list) in [("link.listen", &k.listen), ("link.connect", &k.connect)] {
+            for e in list {
+                if !e.contains('/') {
+                    p.push(format!(
+                        "{key}: {e:?} is not a zenoh endpoint like tcp/127.0.0.1:7447"
+                    ));
+                }
+            }
+        }
+        if k.frame_id.is_empty() {
+            p.push("link.frame_id is empty".into());
+        }
         for (key, v) in [
             ("link.calm_w_omega", k.calm_w_omega),
             ("link.calm_w_roll", k.calm_w_roll),
@@ -840,6 +916,40 @@ impl Config {
         if let Some(a) = f.silent_after_ms {
             p.range("plant.faults.silent_after_ms", a, 0.0, 3.6e6);
         }
+
+        let r = &self.record;
+        if r.dir.as_os_str().is_empty() {
+            p.push("record.dir is empty".into());
+        }
+        p.range("record.max_file_size_mb", r.max_file_size_mb, 1.0, 1e6);
+        p.range(
+            "record.max_file_duration_s",
+            r.max_file_duration_s,
+            1.0,
+            86400.0,
+        );
+        p.range(
+            "record.chunk_size_kb",
+            r.chunk_size_kb as f64,
+            16.0,
+            65536.0,
+        );
+        if r.chunk_size_kb as f64 / 1024.0 > r.max_file_size_mb {
+            p.push(format!(
+                "record.chunk_size_kb = {} is larger than record.max_file_size_mb = {}",
+                r.chunk_size_kb, r.max_file_size_mb
+            ));
+        }
+        p.range("record.chunk_interval_s", r.chunk_interval_s, 0.05, 60.0);
+        if r.compression != "lz4" && r.compression != "none" {
+            p.push(format!(
+                "record.compression = {:?} must be \"lz4\" or \"none\"",
+                r.compression
+            ));
+        }
+        // The state service keeps at most 512 samples per subscriber.
+        p.range("record.queue_samples", r.queue_samples as f64, 16.0, 512.0);
+        p.range("record.nice", r.nice as f64, 0.0, 19.0);
         p.finish()
     }
 }

@@ -110,13 +110,16 @@ enum Cmd {
         #[arg(
             long,
             value_name = "FILE",
-            conflicts_with = "pcap",
-            required_unless_present = "pcap"
+            conflicts_with_all = ["pcap", "mcap"],
+            required_unless_present_any = ["pcap", "mcap"]
         )]
         frames: Option<PathBuf>,
         /// A pcap capture of the robot's UDP traffic.
-        #[arg(long, value_name = "FILE")]
+        #[arg(long, value_name = "FILE", conflicts_with = "mcap")]
         pcap: Option<PathBuf>,
+        /// An MCAP recording made by `himha record`.
+        #[arg(long, value_name = "FILE")]
+        mcap: Option<PathBuf>,
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
         /// Velocity command VX,VY,WZ.
@@ -223,8 +226,10 @@ fn real_main() -> Result<i32> {
             let cfg = load_config(&config, &over)?;
             signals::install();
             let link = start_link(&cfg)?;
+            let recorder = start_recorder(&cfg)?;
             let summary = run_service(&cfg, options(&cfg, duration));
             stop_link(link);
+            stop_recorder(recorder);
             print_summary(&summary?);
             Ok(0)
         }
@@ -262,16 +267,18 @@ fn real_main() -> Result<i32> {
             config,
             frames,
             pcap,
+            mcap,
             out,
             command,
             docking,
         } => {
             let cfg = load_config(&config, &Overrides::none())?;
             let command = parse_command(&command)?;
-            let frames = match (frames, pcap) {
-                (Some(f), _) => himha::replay::frames_from_raw(&f)?,
-                (None, Some(p)) => himha::replay::frames_from_pcap(&p)?,
-                (None, None) => bail!("give --frames or --pcap"),
+            let frames = match (frames, pcap, mcap) {
+                (Some(f), _, _) => himha::replay::frames_from_raw(&f)?,
+                (None, Some(p), _) => himha::replay::frames_from_pcap(&p)?,
+                (None, None, Some(m)) => himha::record::frames_from_mcap(&m)?,
+                (None, None, None) => bail!("give --frames, --pcap or --mcap"),
             };
             let (engine, contract) = OnnxPolicy::load(&cfg.resolve(&cfg.policy.model), &cfg)?;
             let file = std::fs::File::create(&out).with_context(|| format!("{}", out.display()))?;
@@ -409,6 +416,33 @@ fn stop_link(link: Option<LinkThread>) {
         match handle.join() {
             Ok(report) => println!("{report}"),
             Err(_) => println!("UAV link thread panicked"),
+        }
+    }
+}
+
+type RecorderThread = (
+    Arc<AtomicBool>,
+    std::thread::JoinHandle<Result<himha::record::RecordReport, himha::record::RecordError>>,
+);
+
+/// Starts the flight recorder beside the service when `record.enabled`.
+fn start_recorder(cfg: &Config) -> Result<Option<RecorderThread>> {
+    if !cfg.record.enabled {
+        return Ok(None);
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let handle = himha::record::spawn(cfg, Arc::clone(&stop)).context("flight recorder")?;
+    Ok(Some((stop, handle)))
+}
+
+fn stop_recorder(recorder: Option<RecorderThread>) {
+    if let Some((stop, handle)) = recorder {
+        // The recorder writes what is still queued and closes its file.
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        match handle.join() {
+            Ok(Ok(report)) => print!("{report}"),
+            Ok(Err(e)) => println!("recorder: {e}"),
+            Err(_) => println!("recorder thread panicked"),
         }
     }
 }
@@ -710,8 +744,10 @@ fn sim(config: &Path, over: &Overrides, duration: f64, script: Script) -> Result
         std::thread::spawn(move || demo_script(&instance, stand_s, duration))
     });
     let link = start_link(&cfg)?;
+    let recorder = start_recorder(&cfg)?;
     let summary = run_service(&cfg, opts);
     stop_link(link);
+    stop_recorder(recorder);
     let summary = summary?;
     if let Some(d) = driver {
         match d.join() {

@@ -347,7 +347,7 @@ fn himha_plant_answers_commands_as_the_robot_would() {
         .unwrap()
         .port();
     let addr = format!("127.0.0.1:{port}");
-    let mut child = Command::new(BIN)
+    let child = Command::new(BIN)
         .args([
             "plant",
             "--config",

@@ -178,3 +178,16 @@ fn passive_sends_zero_torque_and_no_gains() {
         );
     }
 }
+
+#[test]
+fn a_stopping_service_damps_and_refuses_to_move_again() {
+    let mut c = controller();
+    let st = standing();
+    accepted(&mut c, &st, Request::Stand);
+    ticks(&mut c, &st, 5);
+    c.shutdown();
+    assert!(c.tick(&input(&st)).is_damping());
+    assert_eq!(c.mode(), Mode::Damping);
+    assert!(c.supervisor().latched().is_none(), "stopping is not a trip");
+    assert_eq!(refused(&mut c, Some(&st), Request::Stand), Refusal::ShuttingDown);
+}

@@ -130,6 +130,8 @@ pub enum Refusal {
     Latched(TripCause),
     /// `clear` while the cause persists.
     CauseRemains(ClearRefusal),
+    /// The service is stopping.
+    ShuttingDown,
 }
 
 impl fmt::Display for Refusal {
@@ -144,6 +146,7 @@ impl fmt::Display for Refusal {
                 c.name()
             ),
             Refusal::CauseRemains(r) => write!(f, "cannot clear: {r}"),
+            Refusal::ShuttingDown => write!(f, "the service is stopping"),
         }
     }
 }
@@ -236,6 +239,7 @@ pub struct Controller<E> {
     q_target: Sdk<f32>,
     tau_cmd: Sdk<f32>,
     proposal: LowCmd,
+    shutting_down: bool,
 }
 
 impl<E: PolicyEngine> Controller<E> {
@@ -282,6 +286,16 @@ impl<E: PolicyEngine> Controller<E> {
             q_target: default_pose,
             tau_cmd: Sdk::default(),
             proposal: LowCmd::default(),
+            shutting_down: false,
+        }
+    }
+
+    /// The service is stopping: Damping from now on (not a trip), and no request moves the
+    /// robot again.
+    pub fn shutdown(&mut self) {
+        self.shutting_down = true;
+        if self.mode != Mode::Damping {
+            self.enter(Mode::Damping);
         }
     }
 
@@ -346,6 +360,7 @@ impl<E: PolicyEngine> Controller<E> {
                 .supervisor
                 .clear(input.state, input.state_age_s)
                 .map_err(Refusal::CauseRemains),
+            _ if self.shutting_down => Err(Refusal::ShuttingDown),
             _ if latched.is_some() => Err(Refusal::Latched(latched.unwrap())),
             Request::Stand => {
                 let Some(st) = input.state else {
@@ -579,7 +594,6 @@ impl<E: PolicyEngine> Controller<E> {
 
     /// Fills the IPC snapshot of this tick (the loop adds timing and link counters).
     pub fn snapshot(&self, input: &TickInput, out: &mut LocoState) {
-        out.tick = self.tick.saturating_sub(1);
         out.mode = self.mode as u8;
         out.docking = (self.mode == Mode::Docking) as u8;
         out.lease_valid = (self.mode == Mode::Docking && self.lease_valid()) as u8;

@@ -132,6 +132,7 @@ impl<E: PolicyEngine> RtLoop<E> {
                 || self.max_ticks.is_some_and(|m| st.counters.ticks >= m);
             if stop_asked && st.stopping_since.is_none() {
                 st.stopping_since = Some(st.counters.ticks);
+                self.controller.shutdown();
             }
             if st
                 .stopping_since
@@ -165,11 +166,7 @@ impl<E: PolicyEngine> RtLoop<E> {
                 st.counters.replies_dropped += 1;
             }
         }
-        let safe = if st.stopping_since.is_some() {
-            self.controller.supervisor().damping()
-        } else {
-            self.controller.tick(&input)
-        };
+        let safe = self.controller.tick(&input);
         if safe.frame().encode(&mut st.frame).is_err() {
             // The supervisor approves only finite frames; this is the last line anyway.
             let _ = self
@@ -184,6 +181,7 @@ impl<E: PolicyEngine> RtLoop<E> {
 
         let s = &mut st.snapshot;
         self.controller.snapshot(&input, s);
+        s.tick = st.counters.ticks;
         s.time_ns = now_ns - st.start_ns;
         s.state_utc_ns = st.last_state_utc_ns;
         s.robot_ok = (st.last_state_ns.is_some()

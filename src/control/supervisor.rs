@@ -381,7 +381,14 @@ mod tests {
     #[test]
     fn checks_other_than_the_estop_wait_for_a_moving_mode() {
         let mut s = Supervisor::new(&Config::default());
-        let fallen = state(|st| st.imu.quaternion_wxyz = [0.7071, 0.7071, 0.0, 0.0]);
+        let fallen = state(|st| {
+            st.imu.quaternion_wxyz = [
+                std::f32::consts::FRAC_1_SQRT_2,
+                std::f32::consts::FRAC_1_SQRT_2,
+                0.0,
+                0.0,
+            ]
+        });
         s.check(0, false, Some(&fallen), 10.0);
         assert!(
             s.latched().is_none(),
