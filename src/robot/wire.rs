@@ -5,7 +5,7 @@
 //! frames. Everything is little-endian, floats are copied bit for bit, fixed-point fields are
 //! clamped here because C would silently wrap them.
 
-use crc::{CRC_32_MPEG_2, Crc};
+use crc::{CRC_32_MPEG_2, Crc, Table};
 
 /// Motor slots in every frame; only the first [`NUM_JOINTS`] drive joints.
 pub const NUM_MOTOR_SLOTS: usize = 20;
@@ -56,7 +56,7 @@ pub const KP_WIRE_MAX: f32 = i16::MAX as f32 / KP_SCALE;
 /// Largest velocity gain the frame can carry.
 pub const KD_WIRE_MAX: f32 = i16::MAX as f32 / KD_SCALE;
 
-const CRC32: Crc<u32> = Crc::<u32>::new(&CRC_32_MPEG_2);
+const CRC32: Crc<u32, Table<16>> = Crc::<u32, Table<16>>::new(&CRC_32_MPEG_2);
 
 /// Unitree's `crc32_core` over the frame's leading 32-bit words: `(len >> 2) - 1` words read
 /// little-endian, MSB-first CRC-32 without reflection or final xor. That is CRC-32/MPEG-2 fed
@@ -64,8 +64,13 @@ const CRC32: Crc<u32> = Crc::<u32>::new(&CRC_32_MPEG_2);
 pub fn crc32_frame(frame: &[u8]) -> u32 {
     let words = (frame.len() >> 2).saturating_sub(1);
     let mut digest = CRC32.digest();
-    for word in frame[..words * 4].chunks_exact(4) {
-        digest.update(&[word[3], word[2], word[1], word[0]]);
+    // Byte-swap a block of words at a time so the table CRC runs over long slices.
+    let mut block = [0u8; 256];
+    for chunk in frame[..words * 4].chunks(block.len()) {
+        for (dst, w) in block.chunks_exact_mut(4).zip(chunk.chunks_exact(4)) {
+            dst.copy_from_slice(&[w[3], w[2], w[1], w[0]]);
+        }
+        digest.update(&block[..chunk.len()]);
     }
     digest.finalize()
 }
