@@ -377,6 +377,8 @@ fn load_config(path: &Path, over: &Overrides) -> Result<Config> {
     if over.no_link {
         cfg.link.enabled = false;
     }
+    // Like every path in the file, the zenoh settings file is relative to the file.
+    cfg.link.zenoh_config = cfg.link.zenoh_config.as_deref().map(|p| cfg.resolve(p));
     cfg.validate().map_err(|p| {
         anyhow::anyhow!(
             "{}: invalid after command-line overrides:\n{p}",

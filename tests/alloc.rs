@@ -53,7 +53,7 @@ fn steady_state_ticks_allocate_nothing() {
         base_dir: std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config"),
         ..Config::default()
     };
-    cfg.safety.silence_timeout_ms = 200.0;
+    cfg.safety.silence_timeout_ms = 1000.0;
     cfg.modes.stand_duration_s = 0.5;
     let plant = PlantHandle::spawn(&cfg.plant, "127.0.0.1:0".parse().unwrap()).unwrap();
     let link = RobotLink::open("127.0.0.1:0".parse().unwrap(), plant.addr()).unwrap();

@@ -30,6 +30,7 @@ fn input(st: &LowState) -> TickInput<'_> {
     TickInput {
         state: Some(st),
         state_age_s: 0.0,
+        silence_s: 0.0,
     }
 }
 
@@ -49,6 +50,8 @@ fn refused(c: &mut Controller<OnnxPolicy>, st: Option<&LowState>, r: Request) ->
         &TickInput {
             state: st,
             state_age_s: 0.0,
+            silence_s: 0.0,
+            silence_s: 0.0,
         },
     );
     reply
@@ -189,5 +192,8 @@ fn a_stopping_service_damps_and_refuses_to_move_again() {
     assert!(c.tick(&input(&st)).is_damping());
     assert_eq!(c.mode(), Mode::Damping);
     assert!(c.supervisor().latched().is_none(), "stopping is not a trip");
-    assert_eq!(refused(&mut c, Some(&st), Request::Stand), Refusal::ShuttingDown);
+    assert_eq!(
+        refused(&mut c, Some(&st), Request::Stand),
+        Refusal::ShuttingDown
+    );
 }

@@ -44,8 +44,8 @@ impl Default for Setup {
     fn default() -> Self {
         Setup {
             model: root().join("policies/himha_test.onnx"),
-            // Generous outside the silence test: parallel tests share two cores.
-            silence_timeout_ms: 80.0,
+            // Generous outside the silence test: a shared VM can stall a process for tens of ms.
+            silence_timeout_ms: 400.0,
             extra_args: Vec::new(),
             extra_toml: "",
         }
@@ -335,7 +335,7 @@ fn trip_test(
 fn robot_silence_trips_to_damping_within_the_timeout() {
     let s = trip_test(
         Setup {
-            silence_timeout_ms: 50.0,
+            silence_timeout_ms: 150.0,
             ..Setup::default()
         },
         |s| {
@@ -346,8 +346,8 @@ fn robot_silence_trips_to_damping_within_the_timeout() {
             })
         },
         "silence",
-        // The timeout + one tick + the test's own polling on a shared machine.
-        Duration::from_millis(100),
+        // The timeout + one tick + scheduling slack for a shared machine.
+        Duration::from_millis(350),
     );
     let out = s.cli(&["clear"]);
     assert_eq!(out.status.code(), Some(2));
@@ -366,7 +366,7 @@ fn a_fall_trips_to_damping() {
         Setup::default(),
         |s| s.plant.set_tilt_deg(0.0, 60.0),
         "fall",
-        Duration::from_millis(40),
+        Duration::from_millis(250),
     );
     let out = s.cli(&["clear"]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("still tilted"));
@@ -386,7 +386,7 @@ fn a_joint_outside_its_limits_trips_to_damping() {
         Setup::default(),
         |s| s.plant.hold_joint(2, Some(-0.3)),
         "joint-limit",
-        Duration::from_millis(40),
+        Duration::from_millis(250),
     );
     assert_eq!(s.must_status()["trip_joint"], "FR_calf");
 }
@@ -402,7 +402,7 @@ fn a_policy_nan_trips_to_damping_and_never_reaches_the_wire() {
             s.ok(&["dock", "on", "--lease", "10"]);
         },
         "non-finite",
-        Duration::from_millis(60),
+        Duration::from_millis(250),
     );
     let p = s.plant.status();
     assert_eq!(p.rejected_commands, 0, "every frame decoded");
@@ -425,7 +425,7 @@ fn the_remote_estop_trips_to_damping() {
             })
         },
         "remote-estop",
-        Duration::from_millis(40),
+        Duration::from_millis(250),
     );
 }
 

@@ -180,6 +180,10 @@ pub struct TickInput<'a> {
     pub state: Option<&'a LowState>,
     /// Seconds since that state arrived.
     pub state_age_s: f32,
+    /// Seconds the robot has left our commands unanswered: from the first command sent after
+    /// the newest state. The robot answers each command, so a stall of our own loop is not
+    /// taken for robot silence.
+    pub silence_s: f32,
 }
 
 /// A linear ramp of joint targets over a number of ticks.
@@ -236,6 +240,8 @@ pub struct Controller<E> {
     remote_enabled: bool,
     remote_deadband: f32,
     lease_until: u64,
+    /// The lease as this tick saw it (the snapshot must agree with the command it shows).
+    lease_ok: bool,
     q_target: Sdk<f32>,
     tau_cmd: Sdk<f32>,
     proposal: LowCmd,
@@ -283,6 +289,7 @@ impl<E: PolicyEngine> Controller<E> {
             remote_enabled: c.remote_enabled,
             remote_deadband: c.remote_deadband,
             lease_until: 0,
+            lease_ok: false,
             q_target: default_pose,
             tau_cmd: Sdk::default(),
             proposal: LowCmd::default(),
@@ -358,7 +365,7 @@ impl<E: PolicyEngine> Controller<E> {
             }
             Request::Clear => self
                 .supervisor
-                .clear(input.state, input.state_age_s)
+                .clear(input.state, input.silence_s)
                 .map_err(Refusal::CauseRemains),
             _ if self.shutting_down => Err(Refusal::ShuttingDown),
             _ if latched.is_some() => Err(Refusal::Latched(latched.unwrap())),
@@ -462,8 +469,9 @@ impl<E: PolicyEngine> Controller<E> {
     /// One tick: supervise, step the mode, approve the frame.
     pub fn tick(&mut self, input: &TickInput) -> SafeCmd {
         self.policy_ran = false;
+        self.lease_ok = self.lease_valid();
         self.supervisor
-            .check(self.tick, self.mode.moves(), input.state, input.state_age_s);
+            .check(self.tick, self.mode.moves(), input.state, input.silence_s);
         if self.supervisor.latched().is_some() && self.mode != Mode::Damping {
             self.enter(Mode::Damping);
         }
@@ -587,7 +595,7 @@ impl<E: PolicyEngine> Controller<E> {
             [0.0; 3]
         };
         self.command = std::array::from_fn(|k| raw[k].clamp(-limits[k], limits[k]));
-        if self.mode == Mode::Docking && !self.lease_valid() {
+        if self.mode == Mode::Docking && !self.lease_ok {
             self.command = [0.0; 3];
         }
     }
@@ -596,8 +604,8 @@ impl<E: PolicyEngine> Controller<E> {
     pub fn snapshot(&self, input: &TickInput, out: &mut LocoState) {
         out.mode = self.mode as u8;
         out.docking = (self.mode == Mode::Docking) as u8;
-        out.lease_valid = (self.mode == Mode::Docking && self.lease_valid()) as u8;
-        out.lease_expired = (self.mode == Mode::Docking && !self.lease_valid()) as u8;
+        out.lease_valid = (self.mode == Mode::Docking && self.lease_ok) as u8;
+        out.lease_expired = (self.mode == Mode::Docking && !self.lease_ok) as u8;
         out.ramp_done =
             (matches!(self.mode, Mode::StandUp | Mode::SitDown) && self.ramp_done()) as u8;
         let trip = self.supervisor.latched();

@@ -87,6 +87,8 @@ pub struct LoopState {
     pub start_ns: u64,
     pub prev_tick_ns: u64,
     pub last_state_ns: Option<u64>,
+    /// The first command sent since the newest state arrived (None: all answered).
+    pub unanswered_since_ns: Option<u64>,
     pub last_state_utc_ns: u64,
     pub snapshot: LocoState,
     pub frame: [u8; LOWCMD_LEN],
@@ -100,6 +102,7 @@ impl LoopState {
             start_ns: now_ns,
             prev_tick_ns: now_ns,
             last_state_ns: None,
+            unanswered_since_ns: None,
             last_state_utc_ns: 0,
             snapshot: LocoState::default(),
             frame: [0; LOWCMD_LEN],
@@ -153,12 +156,17 @@ impl<E: PolicyEngine> RtLoop<E> {
         if self.link.poll() {
             st.last_state_ns = Some(now_ns);
             st.last_state_utc_ns = realtime_ns();
+            st.unanswered_since_ns = None;
         }
         let state_age_s = st.last_state_ns.map_or(0.0, |t| (now_ns - t) as f32 * 1e-9);
+        let silence_s = st
+            .unanswered_since_ns
+            .map_or(0.0, |t| (now_ns - t) as f32 * 1e-9);
         let latest = self.link.latest().copied();
         let input = TickInput {
             state: latest.as_ref(),
             state_age_s,
+            silence_s,
         };
         while let Some((id, req)) = self.requests.pop() {
             let reply = self.controller.request(req, &input);
@@ -178,6 +186,9 @@ impl<E: PolicyEngine> RtLoop<E> {
         }
         // A send error (robot not listening yet) is counted by the link; the loop goes on.
         let _ = self.link.send(&st.frame);
+        if st.last_state_ns.is_some() && st.unanswered_since_ns.is_none() {
+            st.unanswered_since_ns = Some(monotonic_ns());
+        }
 
         let s = &mut st.snapshot;
         self.controller.snapshot(&input, s);
@@ -185,7 +196,7 @@ impl<E: PolicyEngine> RtLoop<E> {
         s.time_ns = now_ns - st.start_ns;
         s.state_utc_ns = st.last_state_utc_ns;
         s.robot_ok = (st.last_state_ns.is_some()
-            && state_age_s < self.controller.supervisor().silence_timeout_s())
+            && silence_s < self.controller.supervisor().silence_timeout_s())
             as u8;
         let c = &st.counters;
         s.late_ticks = c.late_ticks;

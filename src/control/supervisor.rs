@@ -204,7 +204,7 @@ impl Supervisor {
 
     /// Checks one tick. `moving` is true in the modes that drive the joints; silence, fall,
     /// limits and power only matter there. The remote e-stop works in every mode.
-    pub fn check(&mut self, tick: u64, moving: bool, state: Option<&LowState>, state_age_s: f32) {
+    pub fn check(&mut self, tick: u64, moving: bool, state: Option<&LowState>, silence_s: f32) {
         let trip = |cause, joint: usize, value: f32| Trip {
             cause,
             tick,
@@ -227,8 +227,8 @@ impl Supervisor {
             self.power_counter = 0;
             return;
         }
-        if state_age_s > self.silence_timeout_s {
-            self.trip(trip(TripCause::Silence, 255, state_age_s));
+        if silence_s > self.silence_timeout_s {
+            self.trip(trip(TripCause::Silence, 255, silence_s));
             return;
         }
         let (roll, pitch) = roll_pitch(st.imu.quaternion_wxyz);
@@ -261,19 +261,15 @@ impl Supervisor {
     }
 
     /// Clears a latched trip, if its cause is gone. The robot stays in Damping.
-    pub fn clear(
-        &mut self,
-        state: Option<&LowState>,
-        state_age_s: f32,
-    ) -> Result<(), ClearRefusal> {
+    pub fn clear(&mut self, state: Option<&LowState>, silence_s: f32) -> Result<(), ClearRefusal> {
         if self.latched.is_none() {
             return Ok(());
         }
         let Some(st) = state else {
             return Err(ClearRefusal::NoState);
         };
-        if state_age_s > self.silence_timeout_s {
-            return Err(ClearRefusal::Silent { age_s: state_age_s });
+        if silence_s > self.silence_timeout_s {
+            return Err(ClearRefusal::Silent { age_s: silence_s });
         }
         if Remote::decode(&st.wireless_remote).held(self.estop_mask) {
             return Err(ClearRefusal::EstopHeld);

@@ -164,15 +164,22 @@ impl OnnxPolicy {
                     Tensor::<f32>::new(&alloc, [1usize, 3]).map_err(ort_err)?,
                 ),
         );
-        Ok((
-            OnnxPolicy {
-                session,
-                input,
-                run_opts,
-                input_len,
-            },
-            contract,
-        ))
+        let mut policy = OnnxPolicy {
+            session,
+            input,
+            run_opts,
+            input_len,
+        };
+        // ONNX Runtime plans its memory on the first runs: do them here, not in the loop,
+        // where they took tens of milliseconds.
+        let zeros = vec![0.0; input_len];
+        let (mut a, mut v) = ([0.0; 12], [0.0; 3]);
+        for _ in 0..3 {
+            policy
+                .infer(&zeros, &mut a, &mut v)
+                .map_err(|e| model_err(format!("a first inference on zeros failed: {e}")))?;
+        }
+        Ok((policy, contract))
     }
 
     pub fn input_len(&self) -> usize {

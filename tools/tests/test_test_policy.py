@@ -31,7 +31,8 @@ def regenerated():
 
 
 def test_regeneration_reproduces_committed_files(regenerated):
-    assert len(regenerated) == 8
+    # 2 networks + 2 golden files + the broken models
+    assert len(regenerated) == 4 + len(make_test_policy.BROKEN)
     for rel, data in regenerated.items():
         path = REPO_ROOT / rel
         assert path.exists(), f"{rel} not committed"
@@ -122,6 +123,14 @@ def test_broken_fixtures():
     assert ins == {"obs_history": [1, 276]} and outs == {"actions": [1, 12], "est_vel": [1, 3]}
     assert meta == {}
     assert len(onnx.load(str(FIXTURES / "no_metadata.onnx")).metadata_props) == 0
+
+
+def test_nan_model_is_finite_until_docking():
+    s = ort.InferenceSession(str(FIXTURES / "nan_when_docking.onnx"))
+    x = np.zeros((1, 276), np.float32)
+    assert np.isfinite(s.run(None, {"obs_history": x})[0]).all()
+    x[0, 45] = 1.0
+    assert np.isnan(s.run(None, {"obs_history": x})[0]).all()
 
 
 def test_broken_models_compute_the_same_network():
