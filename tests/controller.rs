@@ -51,7 +51,6 @@ fn refused(c: &mut Controller<OnnxPolicy>, st: Option<&LowState>, r: Request) ->
             state: st,
             state_age_s: 0.0,
             silence_s: 0.0,
-            silence_s: 0.0,
         },
     );
     reply
