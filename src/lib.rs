@@ -3,6 +3,7 @@
 //! The crate is a library (everything testable) plus the `himha` binary. See
 //! `docs/architecture.md` for the flow of one tick and the module boundaries.
 
+pub mod cdr;
 pub mod config;
 pub mod control;
 pub mod ipc;

@@ -2,8 +2,7 @@
 //! schemas: `sensor_msgs/msg/Imu`, `sensor_msgs/msg/JointState`, `geometry_msgs/msg/TwistStamped`.
 //! Alignment counts from the end of the 4-byte encapsulation header.
 
-/// The encapsulation header: CDR, little-endian.
-const ENCAPSULATION: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
+use crate::cdr::{Reader, Stamp, Writer};
 
 const SEP: &str =
     "================================================================================\n";
@@ -62,58 +61,11 @@ pub fn twist_stamped_schema() -> String {
     s
 }
 
-/// Appends CDR to a reused buffer.
-pub struct CdrWriter<'a> {
-    buf: &'a mut Vec<u8>,
-}
-
-impl<'a> CdrWriter<'a> {
-    /// Clears `buf` and writes the encapsulation header.
-    pub fn new(buf: &'a mut Vec<u8>) -> CdrWriter<'a> {
-        buf.clear();
-        buf.extend_from_slice(&ENCAPSULATION);
-        CdrWriter { buf }
-    }
-    fn align(&mut self, n: usize) {
-        let pos = self.buf.len() - ENCAPSULATION.len();
-        let pad = (n - pos % n) % n;
-        self.buf.extend(std::iter::repeat_n(0u8, pad));
-    }
-    pub fn i32(&mut self, v: i32) {
-        self.align(4);
-        self.buf.extend_from_slice(&v.to_le_bytes());
-    }
-    pub fn u32(&mut self, v: u32) {
-        self.align(4);
-        self.buf.extend_from_slice(&v.to_le_bytes());
-    }
-    pub fn f64(&mut self, v: f64) {
-        self.align(8);
-        self.buf.extend_from_slice(&v.to_le_bytes());
-    }
-    pub fn string(&mut self, s: &str) {
-        self.u32(s.len() as u32 + 1);
-        self.buf.extend_from_slice(s.as_bytes());
-        self.buf.push(0);
-    }
-    /// `std_msgs/Header`.
-    pub fn header(&mut self, stamp_ns: u64, frame_id: &str) {
-        self.i32((stamp_ns / 1_000_000_000) as i32);
-        self.u32((stamp_ns % 1_000_000_000) as u32);
-        self.string(frame_id);
-    }
-    pub fn f64s(&mut self, v: impl IntoIterator<Item = f64>) {
-        for x in v {
-            self.f64(x);
-        }
-    }
-    /// A sequence of float64.
-    pub fn f64_seq(&mut self, v: &[f32]) {
-        self.u32(v.len() as u32);
-        for &x in v {
-            self.f64(x as f64);
-        }
-    }
+/// Writes a message into the reused `buf`.
+fn write(buf: &mut Vec<u8>, body: impl FnOnce(&mut Writer)) {
+    let mut w = Writer::new(std::mem::take(buf));
+    body(&mut w);
+    *buf = w.finish();
 }
 
 /// `sensor_msgs/msg/Imu`; the robot gives the quaternion (w, x, y, z), ROS wants (x, y, z, w).
@@ -126,14 +78,15 @@ pub fn imu(
     gyro_radps: [f32; 3],
     accel_mps2: [f32; 3],
 ) {
-    let mut w = CdrWriter::new(buf);
-    w.header(stamp_ns, frame_id);
-    w.f64s([q_wxyz[1], q_wxyz[2], q_wxyz[3], q_wxyz[0]].map(f64::from));
-    w.f64s([0.0; 9]);
-    w.f64s(gyro_radps.map(f64::from));
-    w.f64s([0.0; 9]);
-    w.f64s(accel_mps2.map(f64::from));
-    w.f64s([0.0; 9]);
+    write(buf, |w| {
+        w.header(Stamp::from_utc_ns(stamp_ns), frame_id);
+        w.f64s(&[q_wxyz[1], q_wxyz[2], q_wxyz[3], q_wxyz[0]].map(f64::from));
+        w.f64s(&[0.0; 9]);
+        w.f64s(&gyro_radps.map(f64::from));
+        w.f64s(&[0.0; 9]);
+        w.f64s(&accel_mps2.map(f64::from));
+        w.f64s(&[0.0; 9]);
+    });
 }
 
 /// `sensor_msgs/msg/JointState`; an empty slice leaves that field empty.
@@ -146,15 +99,16 @@ pub fn joint_state(
     velocity: &[f32],
     effort: &[f32],
 ) {
-    let mut w = CdrWriter::new(buf);
-    w.header(stamp_ns, frame_id);
-    w.u32(names.len() as u32);
-    for n in names {
-        w.string(n);
-    }
-    w.f64_seq(position);
-    w.f64_seq(velocity);
-    w.f64_seq(effort);
+    write(buf, |w| {
+        w.header(Stamp::from_utc_ns(stamp_ns), frame_id);
+        w.u32(names.len() as u32);
+        for n in names {
+            w.string(n);
+        }
+        w.f64_seq(position);
+        w.f64_seq(velocity);
+        w.f64_seq(effort);
+    });
 }
 
 /// `geometry_msgs/msg/TwistStamped`.
@@ -165,68 +119,11 @@ pub fn twist_stamped(
     linear: [f32; 3],
     angular: [f32; 3],
 ) {
-    let mut w = CdrWriter::new(buf);
-    w.header(stamp_ns, frame_id);
-    w.f64s(linear.map(f64::from));
-    w.f64s(angular.map(f64::from));
-}
-
-/// Reads CDR written as above (for the plots and replay).
-pub struct CdrReader<'a> {
-    b: &'a [u8],
-    at: usize,
-}
-
-impl<'a> CdrReader<'a> {
-    /// None unless the data starts with the little-endian CDR header.
-    pub fn new(b: &'a [u8]) -> Option<CdrReader<'a>> {
-        (b.get(..4)? == ENCAPSULATION).then_some(CdrReader { b, at: 4 })
-    }
-    fn align(&mut self, n: usize) {
-        let pos = self.at - 4;
-        self.at += (n - pos % n) % n;
-    }
-    fn take(&mut self, n: usize) -> Option<&'a [u8]> {
-        let s = self.b.get(self.at..self.at.checked_add(n)?)?;
-        self.at += n;
-        Some(s)
-    }
-    pub fn i32(&mut self) -> Option<i32> {
-        self.align(4);
-        Some(i32::from_le_bytes(self.take(4)?.try_into().ok()?))
-    }
-    pub fn u32(&mut self) -> Option<u32> {
-        self.align(4);
-        Some(u32::from_le_bytes(self.take(4)?.try_into().ok()?))
-    }
-    pub fn f64(&mut self) -> Option<f64> {
-        self.align(8);
-        Some(f64::from_le_bytes(self.take(8)?.try_into().ok()?))
-    }
-    pub fn string(&mut self) -> Option<String> {
-        let n = self.u32()? as usize;
-        let s = self.take(n)?;
-        let s = s.strip_suffix(&[0]).unwrap_or(s);
-        Some(String::from_utf8_lossy(s).into_owned())
-    }
-    /// (stamp ns, frame_id).
-    pub fn header(&mut self) -> Option<(u64, String)> {
-        let sec = self.i32()?;
-        let nsec = self.u32()?;
-        let frame = self.string()?;
-        Some((sec as u64 * 1_000_000_000 + nsec as u64, frame))
-    }
-    pub fn f64_array<const N: usize>(&mut self) -> Option<[f64; N]> {
-        let mut a = [0.0; N];
-        for x in &mut a {
-            *x = self.f64()?;
-        }
-        Some(a)
-    }
-    pub fn f64_seq(&mut self) -> Option<Vec<f64>> {
-        let n = self.u32()? as usize;
-        (0..n).map(|_| self.f64()).collect()
-    }
+    write(buf, |w| {
+        w.header(Stamp::from_utc_ns(stamp_ns), frame_id);
+        w.f64s(&linear.map(f64::from));
+        w.f64s(&angular.map(f64::from));
+    });
 }
 
 /// A decoded `sensor_msgs/msg/Imu` (quaternion back in the robot's w, x, y, z order).
@@ -239,18 +136,13 @@ pub struct ImuMsg {
 }
 
 pub fn read_imu(data: &[u8]) -> Option<ImuMsg> {
-    let mut r = CdrReader::new(data)?;
-    let (stamp_ns, _) = r.header()?;
-    let [x, y, z, w] = r.f64_array::<4>()?;
-    r.f64_array::<9>()?;
-    let gyro_radps = r.f64_array::<3>()?;
-    r.f64_array::<9>()?;
-    let accel_mps2 = r.f64_array::<3>()?;
+    let m = crate::cdr::Imu::decode(data).ok()?;
+    let [x, y, z, w] = m.orientation_xyzw;
     Some(ImuMsg {
-        stamp_ns,
+        stamp_ns: m.stamp.utc_ns(),
         q_wxyz: [w, x, y, z],
-        gyro_radps,
-        accel_mps2,
+        gyro_radps: m.angular_velocity_radps,
+        accel_mps2: m.linear_acceleration_mps2,
     })
 }
 
@@ -265,24 +157,26 @@ pub struct JointStateMsg {
 }
 
 pub fn read_joint_state(data: &[u8]) -> Option<JointStateMsg> {
-    let mut r = CdrReader::new(data)?;
-    let (stamp_ns, _) = r.header()?;
-    let n = r.u32()? as usize;
-    let name = (0..n).map(|_| r.string()).collect::<Option<Vec<_>>>()?;
+    let mut r = Reader::new(data).ok()?;
+    let (stamp, _) = r.header().ok()?;
+    let n = r.u32().ok()? as usize;
+    let name = (0..n.min(data.len()))
+        .map(|_| r.string())
+        .collect::<Result<Vec<_>, _>>()
+        .ok()?;
     Some(JointStateMsg {
-        stamp_ns,
+        stamp_ns: stamp.utc_ns(),
         name,
-        position: r.f64_seq()?,
-        velocity: r.f64_seq()?,
-        effort: r.f64_seq()?,
+        position: r.f64_seq().ok()?,
+        velocity: r.f64_seq().ok()?,
+        effort: r.f64_seq().ok()?,
     })
 }
 
 /// (linear, angular) of a `geometry_msgs/msg/TwistStamped`.
 pub fn read_twist_stamped(data: &[u8]) -> Option<(u64, [f64; 3], [f64; 3])> {
-    let mut r = CdrReader::new(data)?;
-    let (stamp_ns, _) = r.header()?;
-    Some((stamp_ns, r.f64_array::<3>()?, r.f64_array::<3>()?))
+    let m = crate::cdr::TwistStamped::decode(data).ok()?;
+    Some((m.stamp.utc_ns(), m.linear_mps, m.angular_radps))
 }
 
 #[cfg(test)]
