@@ -7,12 +7,10 @@ mod common;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use himha::config::Config;
 use himha::control::service::{ServiceOptions, run_service};
-use himha::ipc::service as ipcsvc;
-use himha::ipc::types::{CommandMsg, kind};
 use himha::plant::PlantHandle;
 
 fn main() {
@@ -33,40 +31,7 @@ fn main() {
         common::machine()
     );
 
-    let instance = cfg.ipc.instance.clone();
-    let driver = std::thread::spawn(move || {
-        let start = Instant::now();
-        let node = ipcsvc::node(&instance, "bench_driver").unwrap();
-        let client = loop {
-            match ipcsvc::command_client(&node, &instance) {
-                Ok(c) => break c,
-                Err(_) if start.elapsed() < Duration::from_secs(10) => {
-                    std::thread::sleep(Duration::from_millis(20))
-                }
-                Err(e) => panic!("{e}"),
-            }
-        };
-        let send = |k: u32, args: [f32; 4]| {
-            let msg = CommandMsg {
-                kind: k,
-                source: 0,
-                args,
-            };
-            ipcsvc::call(&client, &instance, msg, Duration::from_secs(1)).unwrap()
-        };
-        std::thread::sleep(Duration::from_millis(300));
-        send(kind::STAND, [0.0; 4]);
-        std::thread::sleep(Duration::from_millis(2500));
-        send(kind::WALK, [0.3, 0.0, 0.1, 3600.0]);
-        // Half walking, half docking (lease refreshed).
-        let t_dock = start.elapsed().as_secs_f64() + (seconds - 3.0) / 2.0;
-        while start.elapsed().as_secs_f64() < seconds - 0.5 {
-            if start.elapsed().as_secs_f64() > t_dock {
-                send(kind::DOCK_ON, [2.0, 0.0, 0.0, 0.0]);
-            }
-            std::thread::sleep(Duration::from_millis(300));
-        }
-    });
+    let driver = common::drive(cfg.ipc.instance.clone(), seconds);
     let summary = run_service(
         &cfg,
         ServiceOptions {

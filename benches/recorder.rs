@@ -3,65 +3,18 @@
 //! subscribed and writing MCAP, comparing tick compute time (`LocoState.compute_ns`) and period
 //! jitter. `HIMHA_BENCH_SECONDS` sets the length of each run (default 20 s).
 
+mod common;
+
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use himha::config::Config;
 use himha::control::service::{RunSummary, ServiceOptions, run_service};
 use himha::control::stats::Percentiles;
-use himha::ipc::service as ipcsvc;
-use himha::ipc::types::{CommandMsg, kind};
 use himha::plant::PlantHandle;
 use himha::record::{RecordOptions, RecordReport, RecorderSettings};
-
-fn machine() -> String {
-    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let model = cpuinfo
-        .lines()
-        .find_map(|l| l.strip_prefix("model name"))
-        .map(|l| l.trim_start_matches([' ', '\t', ':']).to_owned())
-        .unwrap_or_else(|| "unknown CPU".into());
-    let nproc = std::thread::available_parallelism().map_or(0, |n| n.get());
-    format!("{model}, nproc {nproc}")
-}
-
-/// Stand, walk, then dock with the lease refreshed, like the UAV would.
-fn drive(instance: String, seconds: f64) -> std::thread::JoinHandle<()> {
-    std::thread::spawn(move || {
-        let start = Instant::now();
-        let node = ipcsvc::node(&instance, "bench_driver").unwrap();
-        let client = loop {
-            match ipcsvc::command_client(&node, &instance) {
-                Ok(c) => break c,
-                Err(_) if start.elapsed() < Duration::from_secs(10) => {
-                    std::thread::sleep(Duration::from_millis(20))
-                }
-                Err(e) => panic!("{e}"),
-            }
-        };
-        let send = |k: u32, args: [f32; 4]| {
-            let msg = CommandMsg {
-                kind: k,
-                source: 0,
-                args,
-            };
-            ipcsvc::call(&client, &instance, msg, Duration::from_secs(1)).unwrap()
-        };
-        std::thread::sleep(Duration::from_millis(300));
-        send(kind::STAND, [0.0; 4]);
-        std::thread::sleep(Duration::from_millis(2500));
-        send(kind::WALK, [0.3, 0.0, 0.1, 3600.0]);
-        let t_dock = start.elapsed().as_secs_f64() + (seconds - 3.0) / 2.0;
-        while start.elapsed().as_secs_f64() < seconds - 0.5 {
-            if start.elapsed().as_secs_f64() > t_dock {
-                send(kind::DOCK_ON, [2.0, 0.0, 0.0, 0.0]);
-            }
-            std::thread::sleep(Duration::from_millis(300));
-        }
-    })
-}
 
 /// CPU time this process has used so far (all threads), s.
 fn process_cpu_s() -> f64 {
@@ -100,7 +53,7 @@ fn run(seconds: f64, with_recorder: bool) -> (RunSummary, Option<(RecordReport, 
         };
         std::thread::spawn(move || himha::record::record(&settings, &opts))
     });
-    let driver = drive(cfg.ipc.instance.clone(), seconds);
+    let driver = common::drive(cfg.ipc.instance.clone(), seconds);
     let summary = run_service(
         &cfg,
         ServiceOptions {
@@ -140,7 +93,7 @@ fn main() {
         .unwrap_or(20.0);
     println!(
         "recorder cost to the loop: 2 x {seconds} s at 500 Hz on {}",
-        machine()
+        common::machine()
     );
     for with in [false, true] {
         let load = loadavg();

@@ -1,7 +1,10 @@
 //! A small timing harness: runs a closure in batches, reports per-call percentiles and the
 //! machine the numbers came from.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
+
+use himha::ipc::service as ipcsvc;
+use himha::ipc::types::{CommandMsg, kind};
 
 /// The CPU model and core count, for quoting figures with their machine.
 pub fn machine() -> String {
@@ -44,4 +47,41 @@ pub fn bench(name: &str, samples: usize, batch: usize, mut f: impl FnMut()) {
         p999 / 1e3,
         max / 1e3
     );
+}
+
+/// Stand, walk, then dock with the lease refreshed, like the UAV would.
+#[allow(dead_code)]
+pub fn drive(instance: String, seconds: f64) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let start = Instant::now();
+        let node = ipcsvc::node(&instance, "bench_driver").unwrap();
+        let client = loop {
+            match ipcsvc::command_client(&node, &instance) {
+                Ok(c) => break c,
+                Err(_) if start.elapsed() < Duration::from_secs(10) => {
+                    std::thread::sleep(Duration::from_millis(20))
+                }
+                Err(e) => panic!("{e}"),
+            }
+        };
+        let send = |k: u32, args: [f32; 4]| {
+            let msg = CommandMsg {
+                kind: k,
+                source: 0,
+                args,
+            };
+            ipcsvc::call(&client, &instance, msg, Duration::from_secs(1)).unwrap()
+        };
+        std::thread::sleep(Duration::from_millis(300));
+        send(kind::STAND, [0.0; 4]);
+        std::thread::sleep(Duration::from_millis(2500));
+        send(kind::WALK, [0.3, 0.0, 0.1, 3600.0]);
+        let t_dock = start.elapsed().as_secs_f64() + (seconds - 3.0) / 2.0;
+        while start.elapsed().as_secs_f64() < seconds - 0.5 {
+            if start.elapsed().as_secs_f64() > t_dock {
+                send(kind::DOCK_ON, [2.0, 0.0, 0.0, 0.0]);
+            }
+            std::thread::sleep(Duration::from_millis(300));
+        }
+    })
 }
