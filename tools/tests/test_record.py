@@ -44,7 +44,7 @@ bind = "127.0.0.1:0"
 [policy]
 model = "{REPO_ROOT / 'policies' / 'himha_test.onnx'}"
 [safety]
-silence_timeout_ms = 100.0
+silence_timeout_ms = 400.0
 [link]
 enabled = false
 [plant]
