@@ -45,8 +45,8 @@ fn config(instance: &str, plant: &PlantHandle) -> Config {
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();
     cfg.ipc.instance = instance.to_owned();
     cfg.link.enabled = false;
-    // Parallel tests share two cores: a generous silence timeout keeps the run out of Damping.
-    cfg.safety.silence_timeout_ms = 100.0;
+    // A shared VM can stall a thread for tens of ms: a generous timeout keeps the run out of Damping.
+    cfg.safety.silence_timeout_ms = 400.0;
     cfg.modes.stand_duration_s = 0.5;
     cfg.record.chunk_interval_s = 0.2;
     cfg.validate().unwrap();

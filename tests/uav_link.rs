@@ -59,7 +59,7 @@ fn test_config(listen: &str) -> Config {
     cfg.ipc.instance = unique_instance();
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();
     cfg.modes.stand_duration_s = 0.5;
-    cfg.safety.silence_timeout_ms = 250.0;
+    cfg.safety.silence_timeout_ms = 400.0;
     cfg.link.enabled = true;
     cfg.link.mode = "peer".into();
     cfg.link.listen = vec![listen.to_owned()];

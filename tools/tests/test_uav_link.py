@@ -77,7 +77,7 @@ model = "{model}"
 [modes]
 stand_duration_s = 0.5
 [safety]
-silence_timeout_ms = 250.0
+silence_timeout_ms = 400.0
 [ipc]
 instance = "{self.instance}"
 [link]
