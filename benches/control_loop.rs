@@ -5,12 +5,8 @@
 mod common;
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
-use std::time::Duration;
 
 use himha::config::Config;
-use himha::control::service::{ServiceOptions, run_service};
 use himha::plant::PlantHandle;
 
 fn main() {
@@ -31,23 +27,10 @@ fn main() {
         common::machine()
     );
 
-    let driver = common::drive(cfg.ipc.instance.clone(), seconds);
-    let summary = run_service(
-        &cfg,
-        ServiceOptions {
-            instance: cfg.ipc.instance.clone(),
-            duration: Some(Duration::from_secs_f64(seconds)),
-            stop: Arc::new(AtomicBool::new(false)),
-        },
-    )
-    .unwrap();
-    driver.join().unwrap();
+    let summary = common::driven_session(&cfg, seconds);
     let c = summary.counters;
     let show = |name: &str, p: &himha::control::stats::Percentiles| {
-        println!(
-            "{name:<24} p50 {:>7.1} us  p99 {:>7.1} us  p99.9 {:>7.1} us  max {:>8.1} us  (n = {})",
-            p.p50_us, p.p99_us, p.p999_us, p.max_us, p.count
-        );
+        println!("{name:<24} {p}");
     };
     show("tick compute", &summary.compute);
     show("period", &summary.period);

@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use himha::config::Config;
-use himha::control::service::{RunSummary, ServiceOptions, run_service};
+use himha::control::service::RunSummary;
 use himha::control::stats::Percentiles;
 use himha::plant::PlantHandle;
 use himha::record::{RecordOptions, RecordReport, RecorderSettings};
@@ -53,17 +53,7 @@ fn run(seconds: f64, with_recorder: bool) -> (RunSummary, Option<(RecordReport, 
         };
         std::thread::spawn(move || himha::record::record(&settings, &opts))
     });
-    let driver = common::drive(cfg.ipc.instance.clone(), seconds);
-    let summary = run_service(
-        &cfg,
-        ServiceOptions {
-            instance: cfg.ipc.instance.clone(),
-            duration: Some(Duration::from_secs_f64(seconds)),
-            stop: Arc::new(AtomicBool::new(false)),
-        },
-    )
-    .unwrap();
-    driver.join().unwrap();
+    let summary = common::driven_session(&cfg, seconds);
     stop.store(true, Ordering::Relaxed);
     let rec = recorder.map(|h| {
         let report = h.join().unwrap().unwrap();
@@ -80,10 +70,7 @@ fn run(seconds: f64, with_recorder: bool) -> (RunSummary, Option<(RecordReport, 
 }
 
 fn line(name: &str, p: &Percentiles) {
-    println!(
-        "  {name:<22} p50 {:>6.1} us  p99 {:>6.1} us  p99.9 {:>7.1} us  max {:>8.1} us  (n = {})",
-        p.p50_us, p.p99_us, p.p999_us, p.max_us, p.count
-    );
+    println!("  {name:<22} {p}");
 }
 
 fn main() {

@@ -684,12 +684,7 @@ fn print_summary(s: &RunSummary) {
         c.overruns,
         c.snapshots_dropped
     );
-    let p = |name: &str, x: &himha::control::stats::Percentiles| {
-        println!(
-            "  {name:<18} p50 {:>7.1} us  p99 {:>7.1} us  p99.9 {:>7.1} us  max {:>8.1} us",
-            x.p50_us, x.p99_us, x.p999_us, x.max_us
-        )
-    };
+    let p = |name: &str, x: &himha::control::stats::Percentiles| println!("  {name:<18} {x}");
     p("tick compute", &s.compute);
     p("period", &s.period);
     p("|period - nominal|", &s.jitter);

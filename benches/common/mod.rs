@@ -3,6 +3,11 @@
 
 use std::time::{Duration, Instant};
 
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use himha::config::Config;
+use himha::control::service::{RunSummary, ServiceOptions, run_service};
 use himha::ipc::service as ipcsvc;
 use himha::ipc::types::{CommandMsg, kind};
 
@@ -84,4 +89,21 @@ pub fn drive(instance: String, seconds: f64) -> std::thread::JoinHandle<()> {
             std::thread::sleep(Duration::from_millis(300));
         }
     })
+}
+
+/// Runs the service for `seconds` while [`drive`] stands, walks and docks it.
+#[allow(dead_code)]
+pub fn driven_session(cfg: &Config, seconds: f64) -> RunSummary {
+    let driver = drive(cfg.ipc.instance.clone(), seconds);
+    let summary = run_service(
+        cfg,
+        ServiceOptions {
+            instance: cfg.ipc.instance.clone(),
+            duration: Some(Duration::from_secs_f64(seconds)),
+            stop: Arc::new(AtomicBool::new(false)),
+        },
+    )
+    .unwrap();
+    driver.join().unwrap();
+    summary
 }

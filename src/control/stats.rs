@@ -33,6 +33,16 @@ pub struct Percentiles {
     pub max_us: f64,
 }
 
+impl std::fmt::Display for Percentiles {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "p50 {:>7.1} us  p99 {:>7.1} us  p99.9 {:>7.1} us  max {:>8.1} us  (n = {})",
+            self.p50_us, self.p99_us, self.p999_us, self.max_us, self.count
+        )
+    }
+}
+
 impl Histogram {
     pub fn record_ns(&mut self, ns: u64) {
         let bin = (ns / 1000) as usize;
