@@ -316,6 +316,39 @@ fn line_legend(c: RGBColor) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
     move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3))
 }
 
+/// One data line, with a legend entry when `label` is given.
+fn line<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    points: impl IntoIterator<Item = (f64, f64)>,
+    color: RGBColor,
+    width: u32,
+    label: Option<&str>,
+) -> Result<(), String> {
+    let s = chart
+        .draw_series(LineSeries::new(points, color.stroke_width(width)))
+        .map_err(|e| e.to_string())?;
+    if let Some(l) = label {
+        s.label(l).legend(line_legend(color));
+    }
+    Ok(())
+}
+
+/// The legend box every figure uses.
+fn legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    font_px: u32,
+    position: SeriesLabelPosition,
+) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .label_font((FAMILY, font_px))
+        .background_style(WHITE.mix(0.85))
+        .border_style(C_GREY)
+        .position(position)
+        .draw()
+        .map_err(|e| e.to_string())
+}
+
 /// Writes every figure into `out_dir`; returns their paths.
 pub fn plot_recording(file: &Path, out_dir: &Path) -> Result<Vec<PathBuf>, RecordError> {
     register_font();
@@ -426,32 +459,26 @@ fn levelling(s: &Series, path: &Path, name: &str) -> Result<(), RecordError> {
     tryp!(shade_docking(&mut c, &spans, &y, true), path);
     tryp!(mark_trips(&mut c, &s.trips, &y, true), path);
     tryp!(
-        c.draw_series(LineSeries::new(
+        line(
+            &mut c,
             [(x.start, -1.0), (x.end, -1.0)],
-            C_GREY.stroke_width(1)
-        )),
-        path
-    )
-    .label("level (g_z = −1)")
-    .legend(line_legend(C_GREY));
-    tryp!(
-        c.draw_series(LineSeries::new(
-            decimate(&s.t_s, |i| s.gz[i], BUCKETS),
-            C_BLUE.stroke_width(2)
-        )),
-        path
-    )
-    .label("g_z")
-    .legend(line_legend(C_BLUE));
-    tryp!(
-        c.configure_series_labels()
-            .label_font((FAMILY, 18))
-            .background_style(WHITE.mix(0.85))
-            .border_style(C_GREY)
-            .position(SeriesLabelPosition::LowerRight)
-            .draw(),
+            C_GREY,
+            1,
+            Some("level (g_z = −1)")
+        ),
         path
     );
+    tryp!(
+        line(
+            &mut c,
+            decimate(&s.t_s, |i| s.gz[i], BUCKETS),
+            C_BLUE,
+            2,
+            Some("g_z")
+        ),
+        path
+    );
+    tryp!(legend(&mut c, 18, SeriesLabelPosition::LowerRight), path);
 
     let y = range_of(
         s.roll_deg.iter().chain(&s.pitch_deg).copied().chain([0.0]),
@@ -480,39 +507,30 @@ fn levelling(s: &Series, path: &Path, name: &str) -> Result<(), RecordError> {
     tryp!(shade_docking(&mut c, &spans, &y, true), path);
     tryp!(mark_trips(&mut c, &s.trips, &y, true), path);
     tryp!(
-        c.draw_series(LineSeries::new(
-            [(x.start, 0.0), (x.end, 0.0)],
-            C_GREY.stroke_width(1)
-        )),
+        line(&mut c, [(x.start, 0.0), (x.end, 0.0)], C_GREY, 1, None),
         path
     );
     tryp!(
-        c.draw_series(LineSeries::new(
+        line(
+            &mut c,
             decimate(&s.t_s, |i| s.roll_deg[i], BUCKETS),
-            C_ORANGE.stroke_width(2)
-        )),
-        path
-    )
-    .label("roll")
-    .legend(line_legend(C_ORANGE));
-    tryp!(
-        c.draw_series(LineSeries::new(
-            decimate(&s.t_s, |i| s.pitch_deg[i], BUCKETS),
-            C_GREEN.stroke_width(2)
-        )),
-        path
-    )
-    .label("pitch")
-    .legend(line_legend(C_GREEN));
-    tryp!(
-        c.configure_series_labels()
-            .label_font((FAMILY, 18))
-            .background_style(WHITE.mix(0.85))
-            .border_style(C_GREY)
-            .position(SeriesLabelPosition::UpperRight)
-            .draw(),
+            C_ORANGE,
+            2,
+            Some("roll")
+        ),
         path
     );
+    tryp!(
+        line(
+            &mut c,
+            decimate(&s.t_s, |i| s.pitch_deg[i], BUCKETS),
+            C_GREEN,
+            2,
+            Some("pitch")
+        ),
+        path
+    );
+    tryp!(legend(&mut c, 18, SeriesLabelPosition::UpperRight), path);
     tryp!(root.present(), path);
     Ok(())
 }
@@ -574,32 +592,26 @@ fn velocity(s: &Series, path: &Path, name: &str) -> Result<(), RecordError> {
         tryp!(shade_docking(&mut c, &spans, &y, k == 0), path);
         tryp!(mark_trips(&mut c, &s.trips, &y, k == 0), path);
         tryp!(
-            c.draw_series(LineSeries::new(
+            line(
+                &mut c,
                 decimate(est_t, |i| est[i], BUCKETS),
-                C_ORANGE.stroke_width(2)
-            )),
-            path
-        )
-        .label(est_label)
-        .legend(line_legend(C_ORANGE));
-        tryp!(
-            c.draw_series(LineSeries::new(
-                decimate(&s.t_s, |i| s.command[i][axis], BUCKETS),
-                C_BLUE.stroke_width(2)
-            )),
-            path
-        )
-        .label("commanded")
-        .legend(line_legend(C_BLUE));
-        tryp!(
-            c.configure_series_labels()
-                .label_font((FAMILY, 16))
-                .background_style(WHITE.mix(0.85))
-                .border_style(C_GREY)
-                .position(SeriesLabelPosition::UpperRight)
-                .draw(),
+                C_ORANGE,
+                2,
+                Some(est_label)
+            ),
             path
         );
+        tryp!(
+            line(
+                &mut c,
+                decimate(&s.t_s, |i| s.command[i][axis], BUCKETS),
+                C_BLUE,
+                2,
+                Some("commanded")
+            ),
+            path
+        );
+        tryp!(legend(&mut c, 16, SeriesLabelPosition::UpperRight), path);
     }
     tryp!(root.present(), path);
     Ok(())
@@ -679,17 +691,23 @@ fn torques(s: &Series, path: &Path, name: &str) -> Result<(), RecordError> {
             );
         }
         tryp!(
-            c.draw_series(LineSeries::new(
+            line(
+                &mut c,
                 decimate(&s.tau_t_s, |i| s.tau_est_nm[i][j], BUCKETS / 3),
-                C_ORANGE.stroke_width(1)
-            )),
+                C_ORANGE,
+                1,
+                None
+            ),
             path
         );
         tryp!(
-            c.draw_series(LineSeries::new(
+            line(
+                &mut c,
                 decimate(&s.tau_cmd_t_s, |i| s.tau_cmd_nm[i][j], BUCKETS / 3),
-                C_BLUE.stroke_width(1)
-            )),
+                C_BLUE,
+                1,
+                None
+            ),
             path
         );
     }
