@@ -83,10 +83,19 @@ pub struct JointsConfig {
     pub sdk_index_of_policy: [usize; 12],
     /// The policy's default pose, rad, the same for every leg.
     pub default_pose_rad: PerJoint,
-    /// Position limits, rad, for the left legs; right hips are mirrored.
+    /// Position limits (Unitree's SDK and training ranges), rad, for the left legs; right hips
+    /// are mirrored.
     pub hip_limits_rad: [f32; 2],
     pub thigh_limits_rad: [f32; 2],
     pub calf_limits_rad: [f32; 2],
+    /// The mechanical range (Unitree's robot description), rad, left legs; right hips mirrored.
+    /// The calf's SDK upper limit (-0.611) lies beyond its stop (-0.646).
+    pub mech_hip_limits_rad: [f32; 2],
+    pub mech_thigh_limits_rad: [f32; 2],
+    pub mech_calf_limits_rad: [f32; 2],
+    /// Joint targets stay twice this inside a mechanical stop; a joint trips once it is this
+    /// close to one (see `safety.joint_limit_margin_rad` for the SDK side).
+    pub stop_margin_rad: f32,
     pub torque_limit_nm: PerJoint,
     pub velocity_limit_radps: PerJoint,
 }
@@ -159,7 +168,8 @@ pub struct SafetyConfig {
     /// |roll| or |pitch| beyond these -> Damping (fall).
     pub max_roll_rad: f32,
     pub max_pitch_rad: f32,
-    /// Measured q beyond a limit by more than this -> Damping.
+    /// In the moving modes a joint trips when it is beyond its SDK limit by more than this,
+    /// or within `joints.stop_margin_rad` of its mechanical stop, whichever comes first.
     pub joint_limit_margin_rad: f32,
     /// Unitree's PowerProtect: a counter rises each tick sum|tau·dq| exceeds this.
     pub power_limit_w: f32,
@@ -168,6 +178,9 @@ pub struct SafetyConfig {
     pub estop_buttons: Vec<String>,
     /// Run everything, send only damping frames.
     pub dry_run: bool,
+    /// On shutdown, damping frames go out this long (so the legs come to rest), then the
+    /// process exits.
+    pub shutdown_damping_s: f32,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -179,7 +192,8 @@ pub struct CommandConfig {
     pub docking_max_vx_mps: f32,
     pub docking_max_vy_mps: f32,
     pub docking_max_wz_radps: f32,
-    /// A velocity command falls back to zero after this long unless renewed.
+    /// A velocity command falls back to zero after this long unless renewed: the longest one
+    /// request holds (`himha walk --for S` renews it while it runs).
     pub timeout_s: f32,
     /// Use the handheld remote's sticks (they win over the CLI while deflected).
     pub remote_enabled: bool,
@@ -371,6 +385,10 @@ impl Default for JointsConfig {
             hip_limits_rad: [-0.873, 1.047],
             thigh_limits_rad: [-0.524, 3.927],
             calf_limits_rad: [-2.775, -0.611],
+            mech_hip_limits_rad: [-1.2217, 1.2217],
+            mech_thigh_limits_rad: [-2.094, 4.189],
+            mech_calf_limits_rad: [-2.775, -0.646],
+            stop_margin_rad: 0.05,
             torque_limit_nm: PerJoint::new(35.278, 35.278, 44.4),
             velocity_limit_radps: PerJoint::new(20.0, 20.0, 15.89),
         }
@@ -382,15 +400,45 @@ impl JointsConfig {
         JointMap::new(self.sdk_index_of_policy).expect("validated at load")
     }
 
-    /// Position limits `[lo, hi]` of SDK joint `i`, with the right hips mirrored.
+    /// Position limits `[lo, hi]` (SDK) of SDK joint `i`, with the right hips mirrored.
     pub fn limits_rad(&self, i: usize) -> [f32; 2] {
+        Self::mirrored(
+            i,
+            [
+                self.hip_limits_rad,
+                self.thigh_limits_rad,
+                self.calf_limits_rad,
+            ],
+        )
+    }
+
+    /// The mechanical range `[lo, hi]` of SDK joint `i`, with the right hips mirrored.
+    pub fn mech_limits_rad(&self, i: usize) -> [f32; 2] {
+        Self::mirrored(
+            i,
+            [
+                self.mech_hip_limits_rad,
+                self.mech_thigh_limits_rad,
+                self.mech_calf_limits_rad,
+            ],
+        )
+    }
+
+    /// Where joint targets of SDK joint `i` may lie: its SDK range, kept
+    /// `2 · stop_margin_rad` inside the mechanical stops.
+    pub fn target_limits_rad(&self, i: usize) -> [f32; 2] {
+        let [lo, hi] = self.limits_rad(i);
+        let [mlo, mhi] = self.mech_limits_rad(i);
+        let m = 2.0 * self.stop_margin_rad;
+        [lo.max(mlo + m), hi.min(mhi - m)]
+    }
+
+    fn mirrored(i: usize, [hip, thigh, calf]: [[f32; 2]; 3]) -> [f32; 2] {
         match i % 3 {
-            0 if crate::robot::joints::is_right_leg_sdk(i) => {
-                [-self.hip_limits_rad[1], -self.hip_limits_rad[0]]
-            }
-            0 => self.hip_limits_rad,
-            1 => self.thigh_limits_rad,
-            _ => self.calf_limits_rad,
+            0 if crate::robot::joints::is_right_leg_sdk(i) => [-hip[1], -hip[0]],
+            0 => hip,
+            1 => thigh,
+            _ => calf,
         }
     }
 }
@@ -448,6 +496,7 @@ impl Default for SafetyConfig {
             power_trip_count: 5,
             estop_buttons: vec!["L2".into(), "B".into()],
             dry_run: false,
+            shutdown_damping_s: 1.0,
         }
     }
 }
@@ -628,6 +677,9 @@ impl Config {
             ("joints.hip_limits_rad", j.hip_limits_rad),
             ("joints.thigh_limits_rad", j.thigh_limits_rad),
             ("joints.calf_limits_rad", j.calf_limits_rad),
+            ("joints.mech_hip_limits_rad", j.mech_hip_limits_rad),
+            ("joints.mech_thigh_limits_rad", j.mech_thigh_limits_rad),
+            ("joints.mech_calf_limits_rad", j.mech_calf_limits_rad),
         ] {
             if !(lim[0].is_finite() && lim[1].is_finite() && lim[0] < lim[1]) {
                 p.push(format!(
@@ -637,26 +689,36 @@ impl Config {
                 p.push(format!("{key} = {lim:?} is beyond ±2π rad"));
             }
         }
-        let pose = &j.default_pose_rad;
-        for (k, v, lim) in [
-            ("hip", pose.hip, j.hip_limits_rad),
-            ("thigh", pose.thigh, j.thigh_limits_rad),
-            ("calf", pose.calf, j.calf_limits_rad),
+        p.range("joints.stop_margin_rad", j.stop_margin_rad as f64, 0.0, 0.2);
+        // Every pose the service drives to must lie where targets may lie, on every leg
+        // (the right hips mirrored).
+        for (key, pose) in [
+            ("joints.default_pose_rad", &j.default_pose_rad),
+            ("modes.sit_pose_rad", &self.modes.sit_pose_rad),
         ] {
-            if !(v >= lim[0] && v <= lim[1]) && k != "hip" {
-                p.push(format!(
-                    "joints.default_pose_rad.{k} = {v} is outside its limits {lim:?}"
-                ));
+            for (k, leg_joint) in ["hip", "thigh", "calf"].into_iter().enumerate() {
+                let v = pose.for_sdk_index(k);
+                let outside: Vec<String> = (0..12)
+                    .filter(|i| i % 3 == k)
+                    .filter_map(|i| {
+                        let [lo, hi] = j.target_limits_rad(i);
+                        (!(v >= lo && v <= hi)).then(|| {
+                            format!(
+                                "{} [{lo:.3}, {hi:.3}]",
+                                crate::robot::joints::SDK_JOINT_NAMES[i]
+                            )
+                        })
+                    })
+                    .collect();
+                if !outside.is_empty() {
+                    p.push(format!(
+                        "{key}.{leg_joint} = {v} is outside the target limits of {} \
+                         (SDK range, {} rad inside the mechanical stops)",
+                        outside.join(", "),
+                        2.0 * j.stop_margin_rad
+                    ));
+                }
             }
-        }
-        // Both hip limit ranges (left, and the mirrored right) must contain the default hip.
-        if !(pose.hip >= j.hip_limits_rad[0].max(-j.hip_limits_rad[1])
-            && pose.hip <= j.hip_limits_rad[1].min(-j.hip_limits_rad[0]))
-        {
-            p.push(format!(
-                "joints.default_pose_rad.hip = {} is outside the left or mirrored right hip limits",
-                pose.hip
-            ));
         }
         // The wire caps feed-forward torque below 128 N·m; the Aliengo's motors far below that.
         for (k, v) in [
@@ -751,6 +813,12 @@ impl Config {
             1.0,
             10000.0,
         );
+        p.range(
+            "safety.shutdown_damping_s",
+            s.shutdown_damping_s as f64,
+            0.2,
+            10.0,
+        );
         match button_mask(&s.estop_buttons) {
             Ok(0) => p.push("safety.estop_buttons is empty: the remote e-stop must exist".into()),
             Ok(_) => {}
@@ -779,7 +847,8 @@ impl Config {
             0.0,
             c.max_wz_radps as f64,
         );
-        p.range("command.timeout_s", c.timeout_s as f64, 0.05, 60.0);
+        // `himha walk` renews its command every 0.1 s.
+        p.range("command.timeout_s", c.timeout_s as f64, 0.25, 60.0);
         p.range(
             "command.remote_deadband",
             c.remote_deadband as f64,
@@ -1023,6 +1092,25 @@ mod tests {
         assert_eq!(j.limits_rad(0), [-1.047, 0.873]); // FR hip
         assert_eq!(j.limits_rad(3), [-0.873, 1.047]); // FL hip
         assert_eq!(j.limits_rad(11), [-2.775, -0.611]); // RL calf
+    }
+
+    #[test]
+    fn every_pose_must_lie_within_the_target_limits() {
+        // 0.05 rad from the calf's stop: within the SDK range, too close to the stop.
+        let e = parse("[modes]\nsit_pose_rad = { hip = 0.0, thigh = 1.2, calf = -2.72 }\n")
+            .unwrap_err();
+        assert!(e.contains("modes.sit_pose_rad.calf = -2.72"), "{e}");
+        assert!(e.contains("FR_calf"), "{e}");
+        // A hip that fits the left legs but not the mirrored right ones.
+        let e = parse("[modes]\nsit_pose_rad = { hip = 0.95, thigh = 1.2, calf = -2.6 }\n")
+            .unwrap_err();
+        assert!(e.contains("modes.sit_pose_rad.hip = 0.95") && e.contains("FR_hip"), "{e}");
+        assert!(!e.contains("FL_hip"), "{e}");
+        let e = parse("[joints]\ndefault_pose_rad = { hip = 0.0, thigh = 0.8, calf = -0.7 }\n")
+            .unwrap_err();
+        assert!(e.contains("joints.default_pose_rad.calf = -0.7"), "{e}");
+        let e = parse("[command]\ntimeout_s = 0.1\n").unwrap_err();
+        assert!(e.contains("command.timeout_s"), "{e}");
     }
 
     #[test]

@@ -138,7 +138,8 @@ enum Cmd {
         vy: f32,
         #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
         wz: f32,
-        /// Hold the command this long, then back to zero.
+        /// Walk this long, then back to zero. The command runs in the foreground, renewed
+        /// every 0.1 s: Ctrl-C stops the robot within `command.timeout_s`.
         #[arg(long = "for", value_name = "S", default_value_t = 1.0)]
         hold_s: f32,
         #[command(flatten)]
@@ -307,7 +308,7 @@ fn real_main() -> Result<i32> {
             wz,
             hold_s,
             inst,
-        } => request(&inst.instance, kind::WALK, [vx, vy, wz, hold_s]),
+        } => walk(&inst.instance, [vx, vy, wz], hold_s),
         Cmd::Dock { state, lease, inst } => match state {
             OnOff::On => request(
                 &inst.instance,
@@ -475,6 +476,23 @@ fn request(instance: &str, k: u32, args: [f32; 4]) -> Result<i32> {
     Ok(if reply.accepted != 0 { 0 } else { 2 })
 }
 
+/// Walks in the foreground for `hold_s`, renewing the command; Ctrl-C stops the robot.
+fn walk(instance: &str, velocity: [f32; 3], hold_s: f32) -> Result<i32> {
+    anyhow::ensure!(
+        hold_s.is_finite() && hold_s >= 0.0,
+        "--for must be seconds >= 0"
+    );
+    let end = ipcsvc::walk_for(instance, velocity, hold_s, |r| println!("{}", r.text()))?;
+    Ok(match end {
+        ipcsvc::WalkEnd::Done => 0,
+        ipcsvc::WalkEnd::Refused => 2,
+        ipcsvc::WalkEnd::Ended(r) => {
+            println!("{}", r.text());
+            2
+        }
+    })
+}
+
 fn mode_name(m: u8) -> &'static str {
     Mode::from_u8(m).map_or("?", |m| m.name())
 }
@@ -513,7 +531,7 @@ fn state_json(s: &LocoState) -> serde_json::Value {
                  "period_us": s.period_ns as f64 / 1e3, "snapshots_dropped": s.snapshots_dropped},
         "link": {"datagrams": s.datagrams, "accepted": s.accepted, "wrong_length": s.wrong_length,
                  "wrong_level": s.wrong_level, "bad_crc": s.bad_crc, "old_firmware": s.old_firmware,
-                 "non_finite": s.non_finite, "sent": s.sent, "send_errors": s.send_errors},
+                 "non_finite": s.non_finite, "bad_quaternion": s.bad_quaternion, "sent": s.sent, "send_errors": s.send_errors},
     })
 }
 
@@ -689,13 +707,14 @@ fn print_summary(s: &RunSummary) {
     p("period", &s.period);
     p("|period - nominal|", &s.jitter);
     println!(
-        "robot link: {} datagrams, {} accepted, rejected: {} length, {} level, {} crc, {} non-finite, {} old firmware; {} sent",
+        "robot link: {} datagrams, {} accepted, rejected: {} length, {} level, {} crc, {} non-finite, {} bad quaternion, {} old firmware; {} sent",
         l.datagrams,
         l.accepted,
         l.wrong_length,
         l.wrong_level,
         l.bad_crc,
         l.non_finite,
+        l.bad_quaternion,
         l.old_firmware,
         l.sent
     );

@@ -70,6 +70,7 @@ fn steady_state_ticks_allocate_nothing() {
         replies: rep_tx,
         stop: Arc::new(AtomicBool::new(false)),
         max_ticks: None,
+        shutdown_damping_ticks: 500,
     };
     let mut st = LoopState::new(monotonic_ns());
     let mut run = |rt: &mut RtLoop<OnnxPolicy>, ticks: u32, watch: bool| -> u64 {

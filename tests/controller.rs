@@ -3,19 +3,28 @@
 
 use std::path::PathBuf;
 
-use himha::config::Config;
-use himha::control::controller::{Refusal, TickInput};
+use himha::config::{Config, PdMode};
+use himha::control::controller::{BadFrame, ClearRefusal, Refusal, TickInput};
 use himha::control::{Controller, Mode, Request, TripCause};
+use himha::ipc::types::LocoState;
 use himha::policy::OnnxPolicy;
-use himha::robot::wire::LowState;
+use himha::robot::udp::Implausible;
+use himha::robot::wire::{LowState, MODE_SERVO};
 
-fn controller() -> Controller<OnnxPolicy> {
-    let cfg = Config {
+fn config() -> Config {
+    Config {
         base_dir: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config"),
         ..Config::default()
-    };
-    let (engine, contract) = OnnxPolicy::load(&cfg.resolve(&cfg.policy.model), &cfg).unwrap();
-    Controller::new(&cfg, engine, contract)
+    }
+}
+
+fn controller_with(cfg: &Config) -> Controller<OnnxPolicy> {
+    let (engine, contract) = OnnxPolicy::load(&cfg.resolve(&cfg.policy.model), cfg).unwrap();
+    Controller::new(cfg, engine, contract)
+}
+
+fn controller() -> Controller<OnnxPolicy> {
+    controller_with(&config())
 }
 
 fn standing() -> LowState {
@@ -31,6 +40,7 @@ fn input(st: &LowState) -> TickInput<'_> {
         state: Some(st),
         state_age_s: 0.0,
         silence_s: 0.0,
+        bad_frame: None,
     }
 }
 
@@ -51,6 +61,7 @@ fn refused(c: &mut Controller<OnnxPolicy>, st: Option<&LowState>, r: Request) ->
             state: st,
             state_age_s: 0.0,
             silence_s: 0.0,
+            bad_frame: None,
         },
     );
     reply
@@ -194,5 +205,381 @@ fn a_stopping_service_damps_and_refuses_to_move_again() {
     assert_eq!(
         refused(&mut c, Some(&st), Request::Stand),
         Refusal::ShuttingDown
+    );
+}
+
+/// The velocity command the controller is applying now, as a snapshot shows it.
+fn command(c: &Controller<OnnxPolicy>, st: &LowState) -> [f32; 3] {
+    let mut snap = LocoState::default();
+    c.snapshot(&input(st), &mut snap);
+    snap.command
+}
+
+/// Passive -> StandUp, ramp done.
+fn stood(c: &mut Controller<OnnxPolicy>, st: &LowState) {
+    accepted(c, st, Request::Stand);
+    ticks(c, st, 1001);
+    assert!(c.request(Request::Status, &input(st)).refused.is_none());
+}
+
+const DOCK: Request = Request::DockOn { lease_s: 30.0 };
+
+#[test]
+fn a_stopped_robot_stays_stopped_when_docking_is_asked_for() {
+    // stand, walk 0.5 m/s for 60 s, stand: the robot stops; a UAV asks to dock.
+    let mut c = controller();
+    let st = standing();
+    stood(&mut c, &st);
+    accepted(&mut c, &st, WALK);
+    ticks(&mut c, &st, 20);
+    assert_eq!(command(&c, &st), [0.5, 0.0, 0.0], "walking");
+    accepted(&mut c, &st, Request::Stand);
+    ticks(&mut c, &st, 300);
+    accepted(&mut c, &st, DOCK);
+    ticks(&mut c, &st, 20);
+    assert_eq!(c.mode(), Mode::Docking);
+    assert_eq!(command(&c, &st), [0.0; 3], "docking from a still stand");
+
+    // The same after damp, clear, stand; and after sitting down.
+    accepted(&mut c, &st, Request::DockOff);
+    accepted(&mut c, &st, WALK);
+    ticks(&mut c, &st, 20);
+    accepted(&mut c, &st, Request::Damp);
+    ticks(&mut c, &st, 5);
+    accepted(&mut c, &st, Request::Clear);
+    stood(&mut c, &st);
+    accepted(&mut c, &st, DOCK);
+    ticks(&mut c, &st, 20);
+    assert_eq!(command(&c, &st), [0.0; 3], "after damp, clear, stand");
+
+    accepted(&mut c, &st, Request::DockOff);
+    accepted(&mut c, &st, WALK);
+    ticks(&mut c, &st, 20);
+    accepted(&mut c, &st, Request::Sit);
+    ticks(&mut c, &st, 1001);
+    assert_eq!(c.mode(), Mode::Damping);
+    stood(&mut c, &st);
+    accepted(&mut c, &st, DOCK);
+    ticks(&mut c, &st, 20);
+    assert_eq!(command(&c, &st), [0.0; 3], "after sit, stand");
+
+    // A new walk moves it again.
+    accepted(&mut c, &st, WALK);
+    ticks(&mut c, &st, 2);
+    assert_eq!(
+        command(&c, &st),
+        [0.3, 0.0, 0.0],
+        "walk, at the docking limit"
+    );
+}
+
+#[test]
+fn a_trip_ends_the_velocity_command() {
+    let mut c = controller();
+    let st = standing();
+    stood(&mut c, &st);
+    accepted(&mut c, &st, WALK);
+    ticks(&mut c, &st, 20);
+    let mut tilted = st;
+    tilted.imu.quaternion_wxyz = [0.7071068, 0.7071068, 0.0, 0.0];
+    ticks(&mut c, &tilted, 1);
+    assert_eq!(c.supervisor().latched().unwrap().cause, TripCause::Fall);
+    accepted(&mut c, &st, Request::Clear);
+    stood(&mut c, &st);
+    accepted(&mut c, &st, DOCK);
+    ticks(&mut c, &st, 20);
+    assert_eq!(command(&c, &st), [0.0; 3]);
+}
+
+#[test]
+fn a_velocity_command_lapses_after_the_configured_timeout_unless_renewed() {
+    let mut cfg = config();
+    cfg.command.timeout_s = 0.5;
+    let mut c = controller_with(&cfg);
+    let st = standing();
+    stood(&mut c, &st);
+    // `--for 60` asks for more than the cap: it holds 0.5 s (250 ticks).
+    accepted(&mut c, &st, WALK);
+    ticks(&mut c, &st, 250);
+    assert_eq!(command(&c, &st), [0.5, 0.0, 0.0], "in force for 250 ticks");
+    ticks(&mut c, &st, 1);
+    assert_eq!(command(&c, &st), [0.0; 3], "lapsed on the 251st");
+    assert_eq!(c.mode(), Mode::Locomotion);
+    // A lapsed command cannot be renewed; a renewal never starts walking.
+    let renew = |hold_s| Request::Renew {
+        vx_mps: 0.5,
+        vy_mps: 0.0,
+        wz_radps: 0.0,
+        hold_s,
+    };
+    assert_eq!(refused(&mut c, Some(&st), renew(1.0)), Refusal::NoCommand);
+    // Less than the cap is honoured; renewals keep it going.
+    accepted(
+        &mut c,
+        &st,
+        Request::Walk {
+            vx_mps: 0.5,
+            vy_mps: 0.0,
+            wz_radps: 0.0,
+            hold_s: 0.1,
+        },
+    );
+    ticks(&mut c, &st, 51);
+    assert_eq!(command(&c, &st), [0.0; 3], "--for 0.1 holds 50 ticks");
+    accepted(&mut c, &st, WALK);
+    for _ in 0..10 {
+        ticks(&mut c, &st, 200);
+        accepted(&mut c, &st, renew(10.0));
+    }
+    ticks(&mut c, &st, 200);
+    assert_eq!(command(&c, &st), [0.5, 0.0, 0.0], "renewed for 4.2 s");
+    // A newer command is not renewed by the older one's sender.
+    accepted(
+        &mut c,
+        &st,
+        Request::Walk {
+            vx_mps: 0.2,
+            vy_mps: 0.0,
+            wz_radps: 0.0,
+            hold_s: 10.0,
+        },
+    );
+    assert_eq!(refused(&mut c, Some(&st), renew(10.0)), Refusal::NoCommand);
+    // Stand ends it: its renewal is refused and the robot stays in StandUp.
+    accepted(&mut c, &st, Request::Stand);
+    assert_eq!(
+        refused(
+            &mut c,
+            Some(&st),
+            Request::Renew {
+                vx_mps: 0.2,
+                vy_mps: 0.0,
+                wz_radps: 0.0,
+                hold_s: 10.0
+            }
+        ),
+        Refusal::NoCommand
+    );
+    assert_eq!(c.mode(), Mode::StandUp);
+}
+
+fn with_q(st: &LowState, sdk: usize, q: f32) -> LowState {
+    let mut s = *st;
+    s.motors[sdk].q_rad = q;
+    s
+}
+
+fn walking() -> (Controller<OnnxPolicy>, LowState) {
+    let mut c = controller();
+    let st = standing();
+    stood(&mut c, &st);
+    accepted(&mut c, &st, WALK);
+    ticks(&mut c, &st, 5);
+    (c, st)
+}
+
+#[test]
+fn joints_trip_before_their_mechanical_stop_and_not_before_the_rule_says() {
+    // (SDK joint, last position that must not trip, first that must), Locomotion.
+    // Calf upper: the stop is -0.646, the trip 0.05 before it (-0.696), well before the SDK's
+    // -0.611 + 0.05. Calf lower: 0.05 inside the stop at -2.775. Thigh and hip: the SDK
+    // range + 0.05 (their stops are further out). FR hip is mirrored.
+    for (joint, fine, trips) in [
+        (2, -0.70, -0.69),
+        (5, -2.72, -2.73),
+        (1, -0.57, -0.58),
+        (4, 3.97, 3.98),
+        (3, -0.92, -0.93),
+        (3, 1.09, 1.10),
+        (0, 0.92, 0.93),
+        (0, -1.09, -1.10),
+    ] {
+        let (mut c, st) = walking();
+        ticks(&mut c, &with_q(&st, joint, fine), 3);
+        assert!(
+            c.supervisor().latched().is_none(),
+            "joint {joint} at {fine}"
+        );
+        ticks(&mut c, &with_q(&st, joint, trips), 1);
+        let t = c.supervisor().latched();
+        assert!(
+            t.is_some_and(|t| t.cause == TripCause::JointLimit && t.joint as usize == joint),
+            "joint {joint} at {trips}: {t:?}"
+        );
+        assert_eq!(c.mode(), Mode::Damping);
+    }
+}
+
+/// Lying on the ground, legs folded: calves at their stop, thighs high, hips abducted.
+fn lying() -> LowState {
+    let mut st = LowState::default();
+    for (i, m) in st.motors[..12].iter_mut().enumerate() {
+        let hip = if i / 3 % 2 == 0 { -0.5 } else { 0.5 };
+        m.q_rad = [hip, 1.45, -2.77][i % 3];
+    }
+    st
+}
+
+fn toward(from: &LowState, to: &LowState, s: f32) -> LowState {
+    let mut st = *from;
+    for i in 0..12 {
+        st.motors[i].q_rad = from.motors[i].q_rad + (to.motors[i].q_rad - from.motors[i].q_rad) * s;
+    }
+    st
+}
+
+#[test]
+fn standing_up_from_lying_folded_is_allowed_but_not_folding_further() {
+    let mut c = controller();
+    let down = lying();
+    let up = standing();
+    // -2.77 is beyond the walking trip window (-2.725): clear and stand accept it.
+    accepted(&mut c, &down, Request::Damp);
+    accepted(&mut c, &down, Request::Clear);
+    accepted(&mut c, &down, Request::Stand);
+    for k in 0..=100 {
+        ticks(&mut c, &toward(&down, &up, k as f32 / 100.0), 10);
+        assert!(c.supervisor().latched().is_none(), "step {k}");
+    }
+    // Stood up; sit lays it down again (the sit pose lies inside the window).
+    accepted(&mut c, &up, Request::Sit);
+    ticks(&mut c, &up, 1001);
+    assert_eq!(c.mode(), Mode::Damping);
+    assert!(c.supervisor().latched().is_none());
+
+    // Starting folded and folding further trips.
+    let mut c = controller();
+    accepted(&mut c, &down, Request::Stand);
+    ticks(&mut c, &down, 10);
+    ticks(&mut c, &with_q(&down, 8, -2.83), 1);
+    let t = c.supervisor().latched().expect("tripped");
+    assert_eq!((t.cause, t.joint), (TripCause::JointLimit, 8));
+    // A joint that has come in may not go back out.
+    let mut c = controller();
+    accepted(&mut c, &down, Request::Stand);
+    let half = toward(&down, &up, 0.5);
+    ticks(&mut c, &half, 10);
+    ticks(&mut c, &with_q(&half, 2, -2.73), 1);
+    assert_eq!(
+        c.supervisor().latched().map(|t| t.cause),
+        Some(TripCause::JointLimit)
+    );
+    // Beyond a mechanical stop is a fault: never cleared.
+    let mut c = controller();
+    accepted(&mut c, &down, Request::Damp);
+    let beyond = with_q(&down, 2, -2.9);
+    assert!(matches!(
+        refused(&mut c, Some(&beyond), Request::Clear),
+        Refusal::CauseRemains(ClearRefusal::JointOutside { joint: 2, .. })
+    ));
+}
+
+#[test]
+fn sitting_down_starts_from_the_target_being_held() {
+    let mut c = controller();
+    let st = standing();
+    stood(&mut c, &st);
+    // The legs sag under load: measured 0.2 rad below the target the motors hold.
+    let mut sagging = st;
+    for i in 0..12 {
+        sagging.motors[i].q_rad -= 0.2;
+    }
+    let held = c.tick(&input(&sagging));
+    accepted(&mut c, &sagging, Request::Sit);
+    let first = c.tick(&input(&sagging));
+    for i in 0..12 {
+        let (a, b) = (held.frame().motors[i].q_rad, first.frame().motors[i].q_rad);
+        assert!(
+            (a - b).abs() < 1e-3,
+            "joint {i}: held {a}, sit starts at {b}"
+        );
+    }
+}
+
+#[test]
+fn motor_side_targets_never_ask_for_more_than_the_torque_limit() {
+    let mut cfg = config();
+    cfg.policy.pd = PdMode::Motor;
+    let tau_max = cfg.joints.torque_limit_nm.sdk_array();
+    let check = |f: &himha::control::SafeCmd, st: &LowState, what: &str| {
+        for i in 0..12 {
+            let m = &f.frame().motors[i];
+            assert_eq!(m.mode, MODE_SERVO);
+            let asked =
+                m.kp * (m.q_rad - st.motors[i].q_rad).abs() + m.kd * st.motors[i].dq_radps.abs();
+            assert!(
+                asked <= tau_max[i] + 1e-3,
+                "{what}: joint {i} asks {asked} N·m"
+            );
+        }
+    };
+    let mut c = controller_with(&cfg);
+    let st = standing();
+    stood(&mut c, &st);
+    // A leg pushed 1 rad away while standing (Kp 80: 80 N·m asked without the limit).
+    let mut pushed = st;
+    pushed.motors[1].q_rad += 1.0;
+    pushed.motors[2].dq_radps = 4.0;
+    let f = c.tick(&input(&pushed));
+    check(&f, &pushed, "StandUp");
+    accepted(&mut c, &st, WALK);
+    for _ in 0..30 {
+        let f = c.tick(&input(&pushed));
+        assert_eq!(c.mode(), Mode::Locomotion);
+        assert!(f.frame().motors[0].kp == 40.0 && f.frame().motors[0].kd == 2.0);
+        check(&f, &pushed, "Locomotion");
+    }
+    // A joint that is where it should be gets its target unchanged.
+    let f = c.tick(&input(&st));
+    let mut snap = LocoState::default();
+    c.snapshot(&input(&st), &mut snap);
+    assert_eq!(f.frame().motors[5].q_rad, snap.q_target_rad[5]);
+}
+
+#[test]
+fn an_implausible_state_frame_trips_at_once_with_its_own_cause() {
+    for what in [Implausible::NonFinite, Implausible::QuaternionNorm(0.0)] {
+        let (mut c, st) = walking();
+        let bad = |fresh, age_s| TickInput {
+            bad_frame: Some(BadFrame { what, age_s, fresh }),
+            ..input(&st)
+        };
+        let f = c.tick(&bad(true, 0.0));
+        assert!(f.is_damping(), "{what:?}: the same tick damps");
+        let t = c.supervisor().latched().unwrap();
+        assert_eq!(t.cause, TripCause::BadState);
+        assert_eq!(TripCause::BadState.name(), "bad-state");
+        // Not cleared while such frames keep coming.
+        let r = c.request(Request::Clear, &bad(false, 0.004));
+        assert!(
+            matches!(
+                r.refused,
+                Some(Refusal::CauseRemains(ClearRefusal::BadState { .. }))
+            ),
+            "{r}"
+        );
+        assert!(
+            c.request(Request::Clear, &bad(false, 1.0))
+                .refused
+                .is_none()
+        );
+    }
+    // Passive: nothing moves, nothing to stop.
+    let mut c = controller();
+    let st = standing();
+    let f = c.tick(&TickInput {
+        bad_frame: Some(BadFrame {
+            what: Implausible::NonFinite,
+            age_s: 0.0,
+            fresh: true,
+        }),
+        ..input(&st)
+    });
+    assert!(c.supervisor().latched().is_none());
+    assert!(
+        f.frame()
+            .motors
+            .iter()
+            .all(|m| m.kp == 0.0 && m.tau_nm == 0.0)
     );
 }

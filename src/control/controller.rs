@@ -12,10 +12,11 @@
 use std::fmt;
 
 use crate::config::{Config, PdMode};
-use crate::control::pd::{JointLimits, pd_torques};
+use crate::control::pd::{JointLimits, pd_torques, torque_limited_targets};
 use crate::control::policy_step::{InferError, PolicyEngine, PolicyRunner};
+pub use crate::control::supervisor::BadFrame;
 pub use crate::control::supervisor::ClearRefusal;
-use crate::control::supervisor::{SafeCmd, Supervisor, Trip, TripCause};
+use crate::control::supervisor::{SafeCmd, Scope, Supervisor, Trip, TripCause};
 use crate::ipc::types::{LocoState, MAX_OBS};
 use crate::policy::contract::PolicyContract;
 use crate::policy::observation::ObsInput;
@@ -66,10 +67,16 @@ impl Mode {
 
     /// Modes that drive the joints (the supervisor's checks apply).
     pub fn moves(self) -> bool {
-        matches!(
-            self,
-            Mode::StandUp | Mode::Locomotion | Mode::Docking | Mode::SitDown
-        )
+        self.scope() != Scope::Idle
+    }
+
+    /// Which supervisor checks apply.
+    pub fn scope(self) -> Scope {
+        match self {
+            Mode::Passive | Mode::Damping => Scope::Idle,
+            Mode::StandUp | Mode::SitDown => Scope::Ramp,
+            Mode::Locomotion | Mode::Docking => Scope::Policy,
+        }
     }
 }
 
@@ -84,8 +91,16 @@ impl fmt::Display for Mode {
 pub enum Request {
     Status,
     Stand,
-    /// Velocity command, valid for `hold_s`.
+    /// Velocity command, valid for `hold_s`, at most `command.timeout_s`.
     Walk {
+        vx_mps: f32,
+        vy_mps: f32,
+        wz_radps: f32,
+        hold_s: f32,
+    },
+    /// Keeps the velocity command in force for `hold_s` more (at most `command.timeout_s`),
+    /// if it is still the same command. Never starts walking.
+    Renew {
         vx_mps: f32,
         vy_mps: f32,
         wz_radps: f32,
@@ -108,6 +123,7 @@ impl Request {
             Request::Status => "status",
             Request::Stand => "stand",
             Request::Walk { .. } => "walk",
+            Request::Renew { .. } => "walk (renewal)",
             Request::DockOn { .. } => "dock on",
             Request::DockOff => "dock off",
             Request::Sit => "sit",
@@ -132,6 +148,8 @@ pub enum Refusal {
     CauseRemains(ClearRefusal),
     /// The service is stopping.
     ShuttingDown,
+    /// A renewal of a velocity command that is no longer in force.
+    NoCommand,
 }
 
 impl fmt::Display for Refusal {
@@ -147,6 +165,11 @@ impl fmt::Display for Refusal {
             ),
             Refusal::CauseRemains(r) => write!(f, "cannot clear: {r}"),
             Refusal::ShuttingDown => write!(f, "the service is stopping"),
+            Refusal::NoCommand => write!(
+                f,
+                "that velocity command has ended (stand, sit, damp, a trip, a newer walk or \
+                 its timeout); `himha walk` again"
+            ),
         }
     }
 }
@@ -184,6 +207,8 @@ pub struct TickInput<'a> {
     /// the newest state. The robot answers each command, so a stall of our own loop is not
     /// taken for robot silence.
     pub silence_s: f32,
+    /// The newest state frame refused for its content, if any.
+    pub bad_frame: Option<BadFrame>,
 }
 
 /// A linear ramp of joint targets over a number of ticks.
@@ -236,13 +261,18 @@ pub struct Controller<E> {
     remote_active: bool,
     max_vel: [f32; 3],
     docking_max_vel: [f32; 3],
+    /// `command.timeout_s`: the longest a velocity request holds.
     max_hold_ticks: u64,
+    max_lease_ticks: u64,
     remote_enabled: bool,
     remote_deadband: f32,
     lease_until: u64,
     /// The lease as this tick saw it (the snapshot must agree with the command it shows).
     lease_ok: bool,
+    /// What the mode asks for (ramp point or policy target) ...
     q_target: Sdk<f32>,
+    /// ... and the target last sent: motor-side PD limits it to the torque limits.
+    q_sent: Sdk<f32>,
     tau_cmd: Sdk<f32>,
     proposal: LowCmd,
     shutting_down: bool,
@@ -253,7 +283,10 @@ impl<E: PolicyEngine> Controller<E> {
         let rate_hz = cfg.control_loop.rate_hz as f32;
         let ticks = |s: f32| (s * rate_hz).round().max(1.0) as u64;
         let c = &cfg.command;
-        let default_pose = Sdk(cfg.joints.default_pose_rad.sdk_array());
+        let limits = JointLimits::from_config(&cfg.joints);
+        // Validated at load; clamped again so no pose of ours can lie outside the limits.
+        let default_pose = limits.clamp_q(&Sdk(cfg.joints.default_pose_rad.sdk_array()));
+        let sit_pose = limits.clamp_q(&Sdk(cfg.modes.sit_pose_rad.sdk_array()));
         Controller {
             tick: 0,
             mode: Mode::Passive,
@@ -268,8 +301,8 @@ impl<E: PolicyEngine> Controller<E> {
             stand_ticks: ticks(cfg.modes.stand_duration_s),
             sit_ticks: ticks(cfg.modes.sit_duration_s),
             default_pose,
-            sit_pose: Sdk(cfg.modes.sit_pose_rad.sdk_array()),
-            limits: JointLimits::from_config(&cfg.joints),
+            sit_pose,
+            limits,
             ramp: Ramp::default(),
             supervisor: Supervisor::new(cfg),
             policy: PolicyRunner::new(engine, contract, cfg),
@@ -285,12 +318,14 @@ impl<E: PolicyEngine> Controller<E> {
                 c.docking_max_vy_mps,
                 c.docking_max_wz_radps,
             ],
-            max_hold_ticks: ticks(60.0),
+            max_hold_ticks: ticks(c.timeout_s),
+            max_lease_ticks: ticks(60.0),
             remote_enabled: c.remote_enabled,
             remote_deadband: c.remote_deadband,
             lease_until: 0,
             lease_ok: false,
             q_target: default_pose,
+            q_sent: default_pose,
             tau_cmd: Sdk::default(),
             proposal: LowCmd::default(),
             shutting_down: false,
@@ -333,10 +368,28 @@ impl<E: PolicyEngine> Controller<E> {
     fn enter(&mut self, mode: Mode) {
         self.mode = mode;
         self.mode_ticks = 0;
+        // A stopped robot stays stopped: only a new walk (or the sticks) moves it again.
+        if !matches!(mode, Mode::Locomotion | Mode::Docking) {
+            self.end_velocity_command();
+        }
     }
 
-    fn ticks_of(&self, s: f32) -> u64 {
-        ((s.max(0.0) * self.rate_hz).round() as u64).min(self.max_hold_ticks)
+    fn end_velocity_command(&mut self) {
+        self.velocity = [0.0; 3];
+        self.velocity_until = self.tick;
+    }
+
+    /// Starts a StandUp or SitDown ramp to `to` from `from`; `q` is the measured pose.
+    fn start_ramp(&mut self, mode: Mode, from: Sdk<f32>, to: Sdk<f32>, ticks: u64, q: Sdk<f32>) {
+        self.ramp = Ramp { from, to, ticks };
+        self.supervisor.begin_ramp(&q);
+        self.enter(mode);
+    }
+
+    /// Ticks in `s` seconds (NaN and negative: none), at most `cap`.
+    fn ticks_of(&self, s: f32, cap: u64) -> u64 {
+        let s = if s.is_finite() { s.max(0.0) } else { 0.0 };
+        ((s * self.rate_hz).round() as u64).min(cap)
     }
 
     /// Handles one request; the answer says what happened or why not.
@@ -363,34 +416,30 @@ impl<E: PolicyEngine> Controller<E> {
                 self.enter(Mode::Damping);
                 Ok(())
             }
-            Request::Clear => self
-                .supervisor
-                .clear(input.state, input.silence_s)
-                .map_err(Refusal::CauseRemains),
+            Request::Clear => {
+                self.end_velocity_command();
+                self.supervisor
+                    .clear(input.state, input.silence_s, input.bad_frame.as_ref())
+                    .map_err(Refusal::CauseRemains)
+            }
             _ if self.shutting_down => Err(Refusal::ShuttingDown),
             _ if latched.is_some() => Err(Refusal::Latched(latched.unwrap())),
             Request::Stand => {
                 let Some(st) = input.state else {
                     return Err(Refusal::NoState);
                 };
+                let q = measured_q(st);
                 match self.mode {
                     Mode::Passive | Mode::Damping => {
-                        self.ramp = Ramp {
-                            from: measured_q(st),
-                            to: self.default_pose,
-                            ticks: self.stand_ticks,
-                        };
-                        self.enter(Mode::StandUp);
+                        let (to, ticks) = (self.default_pose, self.stand_ticks);
+                        self.start_ramp(Mode::StandUp, q, to, ticks, q);
                         Ok(())
                     }
-                    // From walking: back to a still stand at the default pose.
+                    // From walking: back to a still stand at the default pose, from the
+                    // target last sent so the holding torque carries on.
                     Mode::Locomotion | Mode::Docking => {
-                        self.ramp = Ramp {
-                            from: self.q_target,
-                            to: self.default_pose,
-                            ticks: self.stand_ticks / 4,
-                        };
-                        self.enter(Mode::StandUp);
+                        let (to, ticks) = (self.default_pose, self.stand_ticks / 4);
+                        self.start_ramp(Mode::StandUp, self.q_sent, to, ticks, q);
                         Ok(())
                     }
                     Mode::StandUp => Ok(()),
@@ -413,7 +462,22 @@ impl<E: PolicyEngine> Controller<E> {
                     m => return Err(Refusal::NotFrom(m)),
                 }
                 self.velocity = finite_or_zero([vx_mps, vy_mps, wz_radps]);
-                self.velocity_until = self.tick + self.ticks_of(hold_s);
+                self.velocity_until = self.tick + self.ticks_of(hold_s, self.max_hold_ticks);
+                Ok(())
+            }
+            Request::Renew {
+                vx_mps,
+                vy_mps,
+                wz_radps,
+                hold_s,
+            } => {
+                let same = finite_or_zero([vx_mps, vy_mps, wz_radps]) == self.velocity;
+                let in_force = matches!(self.mode, Mode::Locomotion | Mode::Docking)
+                    && self.tick < self.velocity_until;
+                if !(same && in_force) {
+                    return Err(Refusal::NoCommand);
+                }
+                self.velocity_until = self.tick + self.ticks_of(hold_s, self.max_hold_ticks);
                 Ok(())
             }
             Request::DockOn { lease_s } => {
@@ -427,7 +491,7 @@ impl<E: PolicyEngine> Controller<E> {
                     Mode::Docking => {}
                     m => return Err(Refusal::NotFrom(m)),
                 }
-                self.lease_until = self.tick + self.ticks_of(lease_s);
+                self.lease_until = self.tick + self.ticks_of(lease_s, self.max_lease_ticks);
                 Ok(())
             }
             Request::DockOff => match self.mode {
@@ -445,18 +509,11 @@ impl<E: PolicyEngine> Controller<E> {
                     return Err(Refusal::NoState);
                 };
                 match self.mode {
+                    // From the target last sent, not the measured pose: the holding torque
+                    // must not drop in one step.
                     Mode::StandUp | Mode::Locomotion | Mode::Docking => {
-                        let from = if self.mode == Mode::StandUp {
-                            measured_q(st)
-                        } else {
-                            self.q_target
-                        };
-                        self.ramp = Ramp {
-                            from,
-                            to: self.sit_pose,
-                            ticks: self.sit_ticks,
-                        };
-                        self.enter(Mode::SitDown);
+                        let (to, ticks) = (self.sit_pose, self.sit_ticks);
+                        self.start_ramp(Mode::SitDown, self.q_sent, to, ticks, measured_q(st));
                         Ok(())
                     }
                     Mode::SitDown => Ok(()),
@@ -470,8 +527,13 @@ impl<E: PolicyEngine> Controller<E> {
     pub fn tick(&mut self, input: &TickInput) -> SafeCmd {
         self.policy_ran = false;
         self.lease_ok = self.lease_valid();
-        self.supervisor
-            .check(self.tick, self.mode.moves(), input.state, input.silence_s);
+        self.supervisor.check(
+            self.tick,
+            self.mode.scope(),
+            input.state,
+            input.silence_s,
+            input.bad_frame.as_ref(),
+        );
         if self.supervisor.latched().is_some() && self.mode != Mode::Damping {
             self.enter(Mode::Damping);
         }
@@ -494,7 +556,7 @@ impl<E: PolicyEngine> Controller<E> {
             Mode::Damping => self.proposal = *self.supervisor.damping().frame(),
             Mode::StandUp | Mode::SitDown => {
                 self.q_target = self.ramp.at(self.mode_ticks);
-                self.motor_pd(self.stand_kp, self.stand_kd);
+                self.motor_pd(st, self.stand_kp, self.stand_kd);
                 if self.mode == Mode::SitDown && self.ramp_done() {
                     self.enter(Mode::Damping);
                 }
@@ -516,11 +578,12 @@ impl<E: PolicyEngine> Controller<E> {
                             &self.limits,
                         );
                         self.tau_cmd = tau;
+                        self.q_sent = self.q_target;
                         for i in 0..NUM_JOINTS {
                             self.proposal.motors[i] = MotorCmd::torque(tau.0[i]);
                         }
                     }
-                    PdMode::Motor => self.motor_pd(self.kp, self.kd),
+                    PdMode::Motor => self.motor_pd(st, self.kp, self.kd),
                 }
             }
         }
@@ -532,12 +595,22 @@ impl<E: PolicyEngine> Controller<E> {
         self.policy_ticks = 0;
     }
 
-    fn motor_pd(&mut self, kp: f32, kd: f32) {
+    /// Targets and gains for the motor drivers; each target limited so the drive cannot be
+    /// asked for more than the torque limit.
+    fn motor_pd(&mut self, st: &LowState, kp: f32, kd: f32) {
         self.tau_cmd = Sdk::default();
+        self.q_sent = torque_limited_targets(
+            &self.q_target,
+            &measured_q(st),
+            &measured_dq(st),
+            kp,
+            kd,
+            &self.limits,
+        );
         for i in 0..NUM_JOINTS {
             self.proposal.motors[i] = MotorCmd {
                 mode: MODE_SERVO,
-                q_rad: self.q_target.0[i],
+                q_rad: self.q_sent.0[i],
                 dq_radps: 0.0,
                 tau_nm: 0.0,
                 kp,
@@ -622,7 +695,7 @@ impl<E: PolicyEngine> Controller<E> {
         out.est_vel_mps = last.est_vel_mps;
         out.actions = last.actions.0;
         out.policy_steps = last.steps;
-        out.q_target_rad = self.q_target.0;
+        out.q_target_rad = self.q_sent.0;
         out.tau_cmd_nm = self.tau_cmd.0;
         out.power_w = self.supervisor.power_w();
         let obs = self.policy.obs_history();

@@ -1,7 +1,9 @@
 //! From the network's actions to joint targets and torques (the Aliengo task):
-//! `q_target = q_default + action_scale · action`, clamped to the joint limits, then either
-//! host-side PD `tau = Kp (q_target − q) − Kd dq` clamped to the torque limits, or targets and
-//! gains handed to the motor drivers.
+//! `q_target = q_default + action_scale · action`, clamped to the target limits (the SDK range,
+//! kept away from the mechanical stops), then either host-side PD
+//! `tau = Kp (q_target − q) − Kd dq` clamped to the torque limits, or targets and gains handed
+//! to the motor drivers, with each target kept close enough to the measured position that
+//! `Kp |q_target − q| + Kd |dq|` stays within the torque limit.
 
 use crate::config::JointsConfig;
 use crate::robot::joints::{JointMap, Policy, Sdk};
@@ -10,6 +12,7 @@ use crate::robot::wire::NUM_JOINTS;
 /// Per-joint limits in SDK order, precomputed from the configuration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct JointLimits {
+    /// Where targets may lie (`JointsConfig::target_limits_rad`).
     pub q_min_rad: Sdk<f32>,
     pub q_max_rad: Sdk<f32>,
     pub tau_max_nm: Sdk<f32>,
@@ -19,8 +22,8 @@ pub struct JointLimits {
 impl JointLimits {
     pub fn from_config(j: &JointsConfig) -> JointLimits {
         JointLimits {
-            q_min_rad: Sdk(std::array::from_fn(|i| j.limits_rad(i)[0])),
-            q_max_rad: Sdk(std::array::from_fn(|i| j.limits_rad(i)[1])),
+            q_min_rad: Sdk(std::array::from_fn(|i| j.target_limits_rad(i)[0])),
+            q_max_rad: Sdk(std::array::from_fn(|i| j.target_limits_rad(i)[1])),
             tau_max_nm: Sdk(j.torque_limit_nm.sdk_array()),
             dq_max_radps: Sdk(j.velocity_limit_radps.sdk_array()),
         }
@@ -51,6 +54,26 @@ pub fn targets_from_actions(
         default_pose.0[j] + action_scale * actions.0[j]
     }));
     limits.clamp_q(&map.to_sdk(&q))
+}
+
+/// Motor-side PD targets: each `q_target` moved toward the measured `q` just enough that
+/// `Kp |q_target − q| + Kd |dq|` is at most the joint's torque limit. When damping alone
+/// reaches the limit, the target is the measured position.
+pub fn torque_limited_targets(
+    q_target: &Sdk<f32>,
+    q: &Sdk<f32>,
+    dq: &Sdk<f32>,
+    kp: f32,
+    kd: f32,
+    limits: &JointLimits,
+) -> Sdk<f32> {
+    if kp <= 0.0 {
+        return *q_target;
+    }
+    Sdk(std::array::from_fn(|i| {
+        let band = (limits.tau_max_nm.0[i] - kd * dq.0[i].abs()).max(0.0) / kp;
+        q_target.0[i].clamp(q.0[i] - band, q.0[i] + band)
+    }))
 }
 
 /// Host-side PD torques (SDK order), clamped to the torque limits.
@@ -86,8 +109,52 @@ mod tests {
             "FL thigh is SDK index 4: {:?}",
             q.0
         );
-        assert_eq!(q.0[2], -2.775, "FR calf clamped to its lower limit");
+        assert!(
+            (q.0[2] + 2.675).abs() < 1e-6,
+            "FR calf clamped 0.1 rad inside its stop: {}",
+            q.0[2]
+        );
         assert_eq!(q.0[1], 0.8);
+    }
+
+    #[test]
+    fn targets_stay_inside_the_mechanical_stops() {
+        let limits = JointLimits::from_config(&JointsConfig::default());
+        // The calf's SDK upper limit (-0.611) is beyond its stop (-0.646): targets end at -0.746.
+        assert!((limits.q_max_rad.0[2] + 0.746).abs() < 1e-6);
+        assert!((limits.q_min_rad.0[2] + 2.675).abs() < 1e-6);
+        assert_eq!(
+            limits.q_max_rad.0[1], 3.927,
+            "thigh: the SDK limit is the tighter one"
+        );
+        assert_eq!(
+            [limits.q_min_rad.0[0], limits.q_max_rad.0[0]],
+            [-1.047, 0.873]
+        );
+    }
+
+    #[test]
+    fn motor_side_targets_cannot_ask_for_more_than_the_torque_limit() {
+        let limits = JointLimits::from_config(&JointsConfig::default());
+        let q = Sdk([0.0; 12]);
+        let mut dq = Sdk([0.0; 12]);
+        dq.0[1] = 5.0; // 3 x 5 = 15 N·m of damping on FR thigh
+        let far = Sdk([2.0; 12]);
+        let t = torque_limited_targets(&far, &q, &dq, 80.0, 3.0, &limits);
+        for i in 0..12 {
+            let asked = 80.0 * (t.0[i] - q.0[i]).abs() + 3.0 * dq.0[i].abs();
+            assert!(asked <= limits.tau_max_nm.0[i] + 1e-4, "joint {i}: {asked}");
+        }
+        assert!((t.0[0] - 35.278 / 80.0).abs() < 1e-6);
+        assert!((t.0[1] - (35.278 - 15.0) / 80.0).abs() < 1e-6);
+        let near = Sdk([0.1; 12]);
+        assert_eq!(
+            torque_limited_targets(&near, &q, &dq, 80.0, 3.0, &limits).0[0],
+            0.1
+        );
+        dq.0[0] = 100.0;
+        let t = torque_limited_targets(&far, &q, &dq, 80.0, 3.0, &limits);
+        assert_eq!(t.0[0], 0.0, "damping alone saturates: target = measured");
     }
 
     #[test]

@@ -5,16 +5,14 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use crate::control::controller::{Controller, Reply, Request, TickInput};
+use crate::control::controller::{BadFrame, Controller, Reply, Request, TickInput};
 use crate::control::signals;
 use crate::ipc::ring::{Consumer, Producer};
 use crate::ipc::types::LocoState;
 use crate::policy::PolicyEngine;
-use crate::robot::udp::RobotLink;
+use crate::robot::udp::{Implausible, RobotLink};
 use crate::robot::wire::LOWCMD_LEN;
 
-/// Ticks of damping sent after a stop was asked for, before the loop ends.
-pub const SHUTDOWN_DAMPING_TICKS: u64 = 100;
 /// A tick that starts later than this fraction of a period after its deadline is late.
 const LATE_FRACTION: u64 = 10;
 
@@ -79,6 +77,9 @@ pub struct RtLoop<E> {
     pub stop: Arc<AtomicBool>,
     /// Ticks to run at most (None = until stopped).
     pub max_ticks: Option<u64>,
+    /// Ticks of damping sent after a stop was asked for, before the loop ends
+    /// (`safety.shutdown_damping_s`).
+    pub shutdown_damping_ticks: u64,
 }
 
 /// The per-tick state of the loop (kept apart so `tick` can be driven by a test clock).
@@ -93,6 +94,8 @@ pub struct LoopState {
     pub snapshot: LocoState,
     pub frame: [u8; LOWCMD_LEN],
     pub stopping_since: Option<u64>,
+    /// Monotonic time and kind of the newest state frame refused for its content.
+    pub last_bad_frame: Option<(u64, Implausible)>,
 }
 
 impl LoopState {
@@ -107,6 +110,7 @@ impl LoopState {
             snapshot: LocoState::default(),
             frame: [0; LOWCMD_LEN],
             stopping_since: None,
+            last_bad_frame: None,
         }
     }
 }
@@ -139,7 +143,7 @@ impl<E: PolicyEngine> RtLoop<E> {
             }
             if st
                 .stopping_since
-                .is_some_and(|t| st.counters.ticks >= t + SHUTDOWN_DAMPING_TICKS)
+                .is_some_and(|t| st.counters.ticks >= t + self.shutdown_damping_ticks)
             {
                 break;
             }
@@ -153,11 +157,21 @@ impl<E: PolicyEngine> RtLoop<E> {
     pub fn tick(&mut self, st: &mut LoopState, now_ns: u64) {
         let period_ns = now_ns - st.prev_tick_ns;
         st.prev_tick_ns = now_ns;
+        let implausible_before = self.link.stats().implausible();
         if self.link.poll() {
             st.last_state_ns = Some(now_ns);
             st.last_state_utc_ns = realtime_ns();
             st.unanswered_since_ns = None;
         }
+        let bad_now = self.link.stats().implausible() > implausible_before;
+        if bad_now && let Some(what) = self.link.last_implausible() {
+            st.last_bad_frame = Some((now_ns, what));
+        }
+        let bad_frame = st.last_bad_frame.map(|(t, what)| BadFrame {
+            what,
+            age_s: (now_ns - t) as f32 * 1e-9,
+            fresh: bad_now,
+        });
         let state_age_s = st.last_state_ns.map_or(0.0, |t| (now_ns - t) as f32 * 1e-9);
         let silence_s = st
             .unanswered_since_ns
@@ -167,6 +181,7 @@ impl<E: PolicyEngine> RtLoop<E> {
             state: latest.as_ref(),
             state_age_s,
             silence_s,
+            bad_frame,
         };
         while let Some((id, req)) = self.requests.pop() {
             let reply = self.controller.request(req, &input);
@@ -210,6 +225,7 @@ impl<E: PolicyEngine> RtLoop<E> {
         s.bad_crc = l.bad_crc;
         s.old_firmware = l.old_firmware;
         s.non_finite = l.non_finite;
+        s.bad_quaternion = l.bad_quaternion;
         s.sent = l.sent;
         s.send_errors = l.send_errors;
         s.period_ns = period_ns.min(u32::MAX as u64) as u32;

@@ -177,6 +177,8 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         max_ticks: opts
             .duration
             .map(|d| (d.as_secs_f64() * cfg.control_loop.rate_hz) as u64),
+        shutdown_damping_ticks: (cfg.safety.shutdown_damping_s as f64 * cfg.control_loop.rate_hz)
+            .round() as u64,
     };
     let loop_cfg = cfg.control_loop.clone();
     let (rt_ready_tx, rt_ready_rx) = mpsc::channel();
@@ -373,6 +375,12 @@ impl Bridge {
                 wz_radps: a[2],
                 hold_s: a[3],
             },
+            kind::WALK_RENEW => Request::Renew {
+                vx_mps: a[0],
+                vy_mps: a[1],
+                wz_radps: a[2],
+                hold_s: a[3],
+            },
             kind::DOCK_ON => Request::DockOn {
                 lease_s: if a[0] > 0.0 && a[0].is_finite() {
                     a[0]
@@ -449,7 +457,7 @@ impl Bridge {
             tracing::error!("{e}");
             self.event(format!("{t:8.3} s  {e}"));
         }
-        let rejected = s.wrong_length + s.wrong_level + s.bad_crc + s.non_finite;
+        let rejected = s.wrong_length + s.wrong_level + s.bad_crc + s.non_finite + s.bad_quaternion;
         // At most one line a second about rejected frames.
         if rejected > self.reported_rejections && s.tick.is_multiple_of(500) {
             tracing::warn!(
@@ -457,6 +465,7 @@ impl Bridge {
                 wrong_level = s.wrong_level,
                 bad_crc = s.bad_crc,
                 non_finite = s.non_finite,
+                bad_quaternion = s.bad_quaternion,
                 "state frames rejected"
             );
             self.reported_rejections = rejected;

@@ -6,8 +6,31 @@
 use std::fmt;
 
 use crate::config::{Config, button_mask};
-use crate::control::pd::JointLimits;
+use crate::robot::joints::Sdk;
+use crate::robot::udp::Implausible;
 use crate::robot::wire::{LowCmd, LowState, MotorCmd, NUM_JOINTS, Remote};
+
+/// Which checks apply in a mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scope {
+    /// Passive and Damping: only the remote e-stop.
+    Idle,
+    /// StandUp and SitDown: every check; a joint that started outside its trip window may be
+    /// there so long as it does not move further out (standing up from lying folded).
+    Ramp,
+    /// Locomotion and Docking: every check, the plain trip window.
+    Policy,
+}
+
+/// The newest implausible state frame the link rejected.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BadFrame {
+    pub what: Implausible,
+    /// Seconds since it arrived (0 in the tick it arrived).
+    pub age_s: f32,
+    /// True in the tick it arrived.
+    pub fresh: bool,
+}
 
 /// Why the supervisor stopped the robot.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -27,6 +50,9 @@ pub enum TripCause {
     RemoteEstop = 6,
     /// `himha damp` (the software e-stop).
     CliEstop = 7,
+    /// A state frame the robot sent with implausible content: a non-finite value or an IMU
+    /// quaternion whose norm is far from 1.
+    BadState = 8,
 }
 
 impl TripCause {
@@ -39,6 +65,7 @@ impl TripCause {
             TripCause::Power => "power",
             TripCause::RemoteEstop => "remote-estop",
             TripCause::CliEstop => "cli-estop",
+            TripCause::BadState => "bad-state",
         }
     }
 
@@ -51,6 +78,7 @@ impl TripCause {
             5 => TripCause::Power,
             6 => TripCause::RemoteEstop,
             7 => TripCause::CliEstop,
+            8 => TripCause::BadState,
             _ => return None,
         })
     }
@@ -90,6 +118,7 @@ pub enum ClearRefusal {
     NoState,
     Silent { age_s: f32 },
     EstopHeld,
+    BadState { what: Implausible },
     Tilted { roll_rad: f32, pitch_rad: f32 },
     JointOutside { joint: u8, q_rad: f32 },
 }
@@ -106,6 +135,9 @@ impl fmt::Display for ClearRefusal {
                 )
             }
             ClearRefusal::EstopHeld => write!(f, "the remote's e-stop buttons are still held"),
+            ClearRefusal::BadState { what } => {
+                write!(f, "the robot is still sending implausible states ({what})")
+            }
             ClearRefusal::Tilted {
                 roll_rad,
                 pitch_rad,
@@ -115,7 +147,7 @@ impl fmt::Display for ClearRefusal {
             ),
             ClearRefusal::JointOutside { joint, q_rad } => write!(
                 f,
-                "joint {} is still outside its limits ({q_rad:.3} rad)",
+                "joint {} is beyond its mechanical stop ({q_rad:.3} rad)",
                 crate::robot::joints::SDK_JOINT_NAMES[*joint as usize]
             ),
         }
@@ -129,7 +161,17 @@ pub struct Supervisor {
     max_roll_rad: f32,
     max_pitch_rad: f32,
     limit_margin_rad: f32,
-    limits: JointLimits,
+    /// The trip window in the moving modes: the SDK range widened by `limit_margin_rad`,
+    /// within `joints.stop_margin_rad` of the mechanical stops.
+    trip_min_rad: Sdk<f32>,
+    trip_max_rad: Sdk<f32>,
+    /// The mechanical range: beyond it (by `limit_margin_rad`) a joint is never cleared.
+    mech_min_rad: Sdk<f32>,
+    mech_max_rad: Sdk<f32>,
+    /// In a ramp: the window each joint may be in, widened to where it started and
+    /// narrowed again as it moves in.
+    allow_min_rad: Sdk<f32>,
+    allow_max_rad: Sdk<f32>,
     power_limit_w: f32,
     power_trip_count: u32,
     estop_mask: u16,
@@ -139,6 +181,14 @@ pub struct Supervisor {
     last_power_w: f32,
     latched: Option<Trip>,
     trips: u32,
+}
+
+/// The first joint outside `[lo - widen, hi + widen]`, and its position.
+fn outside(st: &LowState, lo: &Sdk<f32>, hi: &Sdk<f32>, widen: f32) -> Option<(usize, f32)> {
+    (0..NUM_JOINTS).find_map(|i| {
+        let q = st.motors[i].q_rad;
+        (q < lo.0[i] - widen || q > hi.0[i] + widen).then_some((i, q))
+    })
 }
 
 /// Roll and pitch (rad) of a (w, x, y, z) quaternion.
@@ -152,6 +202,14 @@ pub fn roll_pitch(q: [f32; 4]) -> (f32, f32) {
 impl Supervisor {
     pub fn new(cfg: &Config) -> Supervisor {
         let s = &cfg.safety;
+        let j = &cfg.joints;
+        let tol = s.joint_limit_margin_rad;
+        let trip_min: [f32; NUM_JOINTS] = std::array::from_fn(|i| {
+            (j.limits_rad(i)[0] - tol).max(j.mech_limits_rad(i)[0] + j.stop_margin_rad)
+        });
+        let trip_max: [f32; NUM_JOINTS] = std::array::from_fn(|i| {
+            (j.limits_rad(i)[1] + tol).min(j.mech_limits_rad(i)[1] - j.stop_margin_rad)
+        });
         let mut damping = LowCmd::default();
         for m in damping.motors[..NUM_JOINTS].iter_mut() {
             *m = MotorCmd::damping(cfg.modes.damping_kd);
@@ -161,7 +219,12 @@ impl Supervisor {
             max_roll_rad: s.max_roll_rad,
             max_pitch_rad: s.max_pitch_rad,
             limit_margin_rad: s.joint_limit_margin_rad,
-            limits: JointLimits::from_config(&cfg.joints),
+            trip_min_rad: Sdk(trip_min),
+            trip_max_rad: Sdk(trip_max),
+            mech_min_rad: Sdk(std::array::from_fn(|i| j.mech_limits_rad(i)[0])),
+            mech_max_rad: Sdk(std::array::from_fn(|i| j.mech_limits_rad(i)[1])),
+            allow_min_rad: Sdk(trip_min),
+            allow_max_rad: Sdk(trip_max),
             power_limit_w: s.power_limit_w,
             power_trip_count: s.power_trip_count,
             estop_mask: button_mask(&s.estop_buttons).expect("validated at load"),
@@ -202,15 +265,47 @@ impl Supervisor {
         }
     }
 
-    /// Checks one tick. `moving` is true in the modes that drive the joints; silence, fall,
-    /// limits and power only matter there. The remote e-stop works in every mode.
-    pub fn check(&mut self, tick: u64, moving: bool, state: Option<&LowState>, silence_s: f32) {
+    /// The trip window `[lo, hi]` of SDK joint `i` in Locomotion and Docking.
+    pub fn trip_limits_rad(&self, i: usize) -> [f32; 2] {
+        [self.trip_min_rad.0[i], self.trip_max_rad.0[i]]
+    }
+
+    /// A StandUp or SitDown ramp starts from the measured pose `q`: a joint outside its trip
+    /// window (legs folded on the ground) may stay where it is, within tolerance, and
+    /// may move in; never beyond its mechanical stop.
+    pub fn begin_ramp(&mut self, q: &Sdk<f32>) {
+        let m = self.limit_margin_rad;
+        for i in 0..NUM_JOINTS {
+            self.allow_min_rad.0[i] = self.trip_min_rad.0[i]
+                .min(q.0[i] - m)
+                .max(self.mech_min_rad.0[i] - m);
+            self.allow_max_rad.0[i] = self.trip_max_rad.0[i]
+                .max(q.0[i] + m)
+                .min(self.mech_max_rad.0[i] + m);
+        }
+    }
+
+    /// Checks one tick. Silence, bad frames, fall, limits and power only matter in the modes
+    /// that drive the joints. The remote e-stop works in every mode.
+    pub fn check(
+        &mut self,
+        tick: u64,
+        scope: Scope,
+        state: Option<&LowState>,
+        silence_s: f32,
+        bad: Option<&BadFrame>,
+    ) {
         let trip = |cause, joint: usize, value: f32| Trip {
             cause,
             tick,
             joint: joint as u8,
             value,
         };
+        if scope != Scope::Idle
+            && let Some(b) = bad.filter(|b| b.fresh)
+        {
+            self.trip(trip(TripCause::BadState, 255, b.what.value()));
+        }
         let Some(st) = state else {
             return;
         };
@@ -223,7 +318,7 @@ impl Supervisor {
             .map(|m| (m.tau_est_nm * m.dq_radps).abs())
             .sum();
         self.last_power_w = power;
-        if !moving {
+        if scope == Scope::Idle {
             self.power_counter = 0;
             return;
         }
@@ -238,7 +333,13 @@ impl Supervisor {
         if pitch.abs() > self.max_pitch_rad {
             self.trip(trip(TripCause::Fall, 255, pitch));
         }
-        if let Some((i, q)) = self.joint_outside_limits(st) {
+        let outside = if scope == Scope::Ramp {
+            self.narrow_ramp_window(st);
+            outside(st, &self.allow_min_rad, &self.allow_max_rad, 0.0)
+        } else {
+            outside(st, &self.trip_min_rad, &self.trip_max_rad, 0.0)
+        };
+        if let Some((i, q)) = outside {
             self.trip(trip(TripCause::JointLimit, i, q));
         }
         if power > self.power_limit_w {
@@ -251,17 +352,26 @@ impl Supervisor {
         }
     }
 
-    fn joint_outside_limits(&self, st: &LowState) -> Option<(usize, f32)> {
+    /// A joint that has moved in toward its window may not go back out by more than the
+    /// tolerance.
+    fn narrow_ramp_window(&mut self, st: &LowState) {
         let m = self.limit_margin_rad;
-        (0..NUM_JOINTS).find_map(|i| {
+        for i in 0..NUM_JOINTS {
             let q = st.motors[i].q_rad;
-            let outside = q < self.limits.q_min_rad.0[i] - m || q > self.limits.q_max_rad.0[i] + m;
-            outside.then_some((i, q))
-        })
+            self.allow_min_rad.0[i] =
+                self.allow_min_rad.0[i].max(self.trip_min_rad.0[i].min(q - m));
+            self.allow_max_rad.0[i] =
+                self.allow_max_rad.0[i].min(self.trip_max_rad.0[i].max(q + m));
+        }
     }
 
     /// Clears a latched trip, if its cause is gone. The robot stays in Damping.
-    pub fn clear(&mut self, state: Option<&LowState>, silence_s: f32) -> Result<(), ClearRefusal> {
+    pub fn clear(
+        &mut self,
+        state: Option<&LowState>,
+        silence_s: f32,
+        bad: Option<&BadFrame>,
+    ) -> Result<(), ClearRefusal> {
         if self.latched.is_none() {
             return Ok(());
         }
@@ -274,6 +384,9 @@ impl Supervisor {
         if Remote::decode(&st.wireless_remote).held(self.estop_mask) {
             return Err(ClearRefusal::EstopHeld);
         }
+        if let Some(b) = bad.filter(|b| b.age_s <= self.silence_timeout_s) {
+            return Err(ClearRefusal::BadState { what: b.what });
+        }
         let (roll, pitch) = roll_pitch(st.imu.quaternion_wxyz);
         if roll.abs() > self.max_roll_rad || pitch.abs() > self.max_pitch_rad {
             return Err(ClearRefusal::Tilted {
@@ -281,7 +394,10 @@ impl Supervisor {
                 pitch_rad: pitch,
             });
         }
-        if let Some((i, q)) = self.joint_outside_limits(st) {
+        // Lying folded is outside the trip window but fine to stand up from; beyond a
+        // mechanical stop is a fault.
+        let m = self.limit_margin_rad;
+        if let Some((i, q)) = outside(st, &self.mech_min_rad, &self.mech_max_rad, m) {
             return Err(ClearRefusal::JointOutside {
                 joint: i as u8,
                 q_rad: q,
@@ -345,13 +461,13 @@ mod tests {
             }
         });
         for tick in 0..5 {
-            s.check(tick, true, Some(&hot), 0.0);
+            s.check(tick, Scope::Policy, Some(&hot), 0.0, None);
             assert!(
                 s.latched().is_none(),
                 "tick {tick}: a short burst is allowed"
             );
         }
-        s.check(5, true, Some(&hot), 0.0);
+        s.check(5, Scope::Policy, Some(&hot), 0.0, None);
         let t = s.latched().expect("tripped");
         assert_eq!(t.cause, TripCause::Power);
         assert!((t.value - 1800.0).abs() < 1.0);
@@ -369,7 +485,7 @@ mod tests {
         let cool = state(|_| {});
         for tick in 0..1000 {
             let st = if tick % 2 == 0 { &hot } else { &cool };
-            s.check(tick, true, Some(st), 0.0);
+            s.check(tick, Scope::Policy, Some(st), 0.0, None);
         }
         assert!(s.latched().is_none());
     }
@@ -385,17 +501,17 @@ mod tests {
                 0.0,
             ]
         });
-        s.check(0, false, Some(&fallen), 10.0);
+        s.check(0, Scope::Idle, Some(&fallen), 10.0, None);
         assert!(
             s.latched().is_none(),
             "Passive on a fallen robot: nothing to stop"
         );
-        s.check(1, true, Some(&fallen), 0.0);
+        s.check(1, Scope::Policy, Some(&fallen), 0.0, None);
         assert_eq!(s.latched().unwrap().cause, TripCause::Fall);
         assert!(matches!(
-            s.clear(Some(&fallen), 0.0),
+            s.clear(Some(&fallen), 0.0, None),
             Err(ClearRefusal::Tilted { .. })
         ));
-        assert!(s.clear(Some(&state(|_| {})), 0.0).is_ok());
+        assert!(s.clear(Some(&state(|_| {})), 0.0, None).is_ok());
     }
 }

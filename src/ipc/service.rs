@@ -189,6 +189,66 @@ pub fn call(
     }
 }
 
+/// How often [`walk_for`] renews its velocity command.
+pub const WALK_RENEW_PERIOD: Duration = Duration::from_millis(100);
+
+/// `himha walk --for S`: sends the velocity command, then renews it every
+/// [`WALK_RENEW_PERIOD`] until `hold_s` has passed. The service holds each request at most
+/// `command.timeout_s`, so the robot stops soon after this process does. `first` sees the
+/// reply to the walk itself.
+pub fn walk_for(
+    instance: &str,
+    velocity: [f32; 3],
+    hold_s: f32,
+    first: impl FnOnce(&ReplyMsg),
+) -> Result<WalkEnd, IpcError> {
+    use crate::ipc::types::kind;
+    let node = node(instance, &format!("himha_cli_{}", std::process::id()))?;
+    let client = command_client(&node, instance)?;
+    let [vx, vy, wz] = velocity;
+    let msg = |kind: u32, hold_s: f32| CommandMsg {
+        kind,
+        source: 0,
+        args: [vx, vy, wz, hold_s],
+    };
+    let timeout = Duration::from_millis(1000);
+    let hold = Duration::from_secs_f32(hold_s.clamp(0.0, 1e6));
+    let t0 = Instant::now();
+    let reply = call(&client, instance, msg(kind::WALK, hold_s), timeout)?;
+    first(&reply);
+    if reply.accepted == 0 {
+        return Ok(WalkEnd::Refused);
+    }
+    loop {
+        let left = hold.saturating_sub(t0.elapsed());
+        std::thread::sleep(left.min(WALK_RENEW_PERIOD));
+        let left = hold.saturating_sub(t0.elapsed());
+        if left.is_zero() {
+            return Ok(WalkEnd::Done);
+        }
+        let r = call(
+            &client,
+            instance,
+            msg(kind::WALK_RENEW, left.as_secs_f32()),
+            timeout,
+        )?;
+        if r.accepted == 0 {
+            return Ok(WalkEnd::Ended(r));
+        }
+    }
+}
+
+/// How a [`walk_for`] ended.
+#[derive(Debug, Clone, Copy)]
+pub enum WalkEnd {
+    /// It walked for the whole time.
+    Done,
+    /// The walk itself was refused.
+    Refused,
+    /// A renewal was refused: the command had ended (stand, sit, damp, a trip, a newer walk).
+    Ended(ReplyMsg),
+}
+
 /// One request and its reply, in one go (a short-lived CLI process).
 pub fn request_once(instance: &str, msg: CommandMsg) -> Result<ReplyMsg, IpcError> {
     let node = node(instance, &format!("himha_cli_{}", std::process::id()))?;

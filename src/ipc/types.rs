@@ -11,7 +11,7 @@ pub const REPLY_TEXT_LEN: usize = 192;
 /// The service's state after one tick. Published every tick.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("himha::LocoState_v1")]
+#[type_name("himha::LocoState_v2")]
 pub struct LocoState {
     /// Loop tick (2 ms at 500 Hz) since the service started.
     pub tick: u64,
@@ -84,6 +84,8 @@ pub struct LocoState {
     pub bad_crc: u64,
     pub old_firmware: u64,
     pub non_finite: u64,
+    /// State frames whose IMU quaternion is not of unit length.
+    pub bad_quaternion: u64,
     pub sent: u64,
     pub send_errors: u64,
 }
@@ -140,6 +142,7 @@ impl Default for LocoState {
             bad_crc: 0,
             old_firmware: 0,
             non_finite: 0,
+            bad_quaternion: 0,
             sent: 0,
             send_errors: 0,
         }
@@ -156,6 +159,8 @@ pub mod kind {
     pub const SIT: u32 = 5;
     pub const DAMP: u32 = 6;
     pub const CLEAR: u32 = 7;
+    /// Same args as WALK: keeps that command in force; never starts walking.
+    pub const WALK_RENEW: u32 = 8;
 }
 
 /// A request to the service (the CLI, the UAV link, any local program).
@@ -166,7 +171,7 @@ pub struct CommandMsg {
     pub kind: u32,
     /// Who asks: 0 = CLI, 1 = UAV link.
     pub source: u32,
-    /// WALK: vx, vy, wz, hold seconds. DOCK_ON: lease seconds in `args[0]`.
+    /// WALK, WALK_RENEW: vx, vy, wz, hold seconds. DOCK_ON: lease seconds in `args[0]`.
     pub args: [f32; 4],
 }
 

@@ -5,7 +5,55 @@
 use std::io;
 use std::net::{SocketAddr, UdpSocket};
 
+use std::fmt;
+
 use crate::robot::wire::{DecodeError, LOWCMD_LEN, LowState};
+
+/// An IMU quaternion whose norm is further than this from 1 is not an attitude.
+pub const QUATERNION_NORM_TOLERANCE: f32 = 0.1;
+
+/// Why a well-formed state frame (length, level and CRC fine) was still refused.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Implausible {
+    /// A NaN or infinite IMU value or joint position, velocity.
+    NonFinite,
+    /// The IMU quaternion's norm (all zeros: 0).
+    QuaternionNorm(f32),
+}
+
+impl Implausible {
+    /// The offending value, as a trip reports it (NaN for a non-finite frame).
+    pub fn value(self) -> f32 {
+        match self {
+            Implausible::NonFinite => f32::NAN,
+            Implausible::QuaternionNorm(n) => n,
+        }
+    }
+
+    /// Checks what the length, level and CRC cannot.
+    pub fn of(state: &LowState) -> Option<Implausible> {
+        if !state.is_finite() {
+            return Some(Implausible::NonFinite);
+        }
+        let n = state
+            .imu
+            .quaternion_wxyz
+            .iter()
+            .map(|v| v * v)
+            .sum::<f32>()
+            .sqrt();
+        ((n - 1.0).abs() > QUATERNION_NORM_TOLERANCE).then_some(Implausible::QuaternionNorm(n))
+    }
+}
+
+impl fmt::Display for Implausible {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Implausible::NonFinite => write!(f, "a non-finite value"),
+            Implausible::QuaternionNorm(n) => write!(f, "IMU quaternion norm {n:.3}, not 1"),
+        }
+    }
+}
 
 /// Counters of what the link received and sent.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -17,6 +65,8 @@ pub struct LinkStats {
     pub bad_crc: u64,
     pub old_firmware: u64,
     pub non_finite: u64,
+    /// Frames whose IMU quaternion is not of unit length.
+    pub bad_quaternion: u64,
     /// Valid states that a newer one in the same drain made obsolete.
     pub superseded: u64,
     pub recv_errors: u64,
@@ -27,7 +77,12 @@ pub struct LinkStats {
 impl LinkStats {
     /// Datagrams that were refused, for any reason.
     pub fn rejected(&self) -> u64 {
-        self.wrong_length + self.wrong_level + self.bad_crc + self.old_firmware + self.non_finite
+        self.wrong_length + self.wrong_level + self.bad_crc + self.old_firmware + self.implausible()
+    }
+
+    /// Well-formed frames refused for their content ([`Implausible`]).
+    pub fn implausible(&self) -> u64 {
+        self.non_finite + self.bad_quaternion
     }
 }
 
@@ -39,6 +94,7 @@ pub struct RobotLink {
     latest: Option<LowState>,
     stats: LinkStats,
     last_error: Option<DecodeError>,
+    last_implausible: Option<Implausible>,
 }
 
 impl RobotLink {
@@ -55,6 +111,7 @@ impl RobotLink {
             latest: None,
             stats: LinkStats::default(),
             last_error: None,
+            last_implausible: None,
         })
     }
 
@@ -82,15 +139,23 @@ impl RobotLink {
             };
             self.stats.datagrams += 1;
             match LowState::decode(&self.buf[..n]) {
-                Ok(state) if state.is_finite() => {
-                    if fresh {
-                        self.stats.superseded += 1;
+                Ok(state) => match Implausible::of(&state) {
+                    None => {
+                        if fresh {
+                            self.stats.superseded += 1;
+                        }
+                        self.latest = Some(state);
+                        self.stats.accepted += 1;
+                        fresh = true;
                     }
-                    self.latest = Some(state);
-                    self.stats.accepted += 1;
-                    fresh = true;
-                }
-                Ok(_) => self.stats.non_finite += 1,
+                    Some(what) => {
+                        match what {
+                            Implausible::NonFinite => self.stats.non_finite += 1,
+                            Implausible::QuaternionNorm(_) => self.stats.bad_quaternion += 1,
+                        }
+                        self.last_implausible = Some(what);
+                    }
+                },
                 Err(e) => {
                     match e {
                         DecodeError::WrongLength { .. } => self.stats.wrong_length += 1,
@@ -112,6 +177,11 @@ impl RobotLink {
 
     pub fn stats(&self) -> &LinkStats {
         &self.stats
+    }
+
+    /// The most recent frame refused for its content.
+    pub fn last_implausible(&self) -> Option<Implausible> {
+        self.last_implausible
     }
 
     /// The most recent rejection, for reports off the real-time path.
