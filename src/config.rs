@@ -1104,7 +1104,10 @@ mod tests {
         // A hip that fits the left legs but not the mirrored right ones.
         let e = parse("[modes]\nsit_pose_rad = { hip = 0.95, thigh = 1.2, calf = -2.6 }\n")
             .unwrap_err();
-        assert!(e.contains("modes.sit_pose_rad.hip = 0.95") && e.contains("FR_hip"), "{e}");
+        assert!(
+            e.contains("modes.sit_pose_rad.hip = 0.95") && e.contains("FR_hip"),
+            "{e}"
+        );
         assert!(!e.contains("FL_hip"), "{e}");
         let e = parse("[joints]\ndefault_pose_rad = { hip = 0.0, thigh = 0.8, calf = -0.7 }\n")
             .unwrap_err();

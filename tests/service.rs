@@ -2,6 +2,7 @@
 //! person would: nothing moves before `stand`, stand-up reaches the default pose, docking shows
 //! in status and in D, and every supervisor trip ends in damping frames within its time.
 
+use std::cell::RefCell;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -28,6 +29,8 @@ struct Service {
     _turn: MutexGuard<'static, ()>,
     plant: PlantHandle,
     child: Option<Child>,
+    /// `himha walk` processes running in the background (they renew their command).
+    walkers: RefCell<Vec<Child>>,
     instance: String,
     _dir: tempfile::TempDir,
 }
@@ -37,6 +40,11 @@ struct Setup {
     model: PathBuf,
     silence_timeout_ms: f32,
     extra_args: Vec<&'static str>,
+    /// Lines added to the `[policy]` section.
+    extra_policy: &'static str,
+    /// Lines added to the `[safety]` section.
+    extra_safety: &'static str,
+    /// Further sections.
     extra_toml: &'static str,
 }
 
@@ -47,6 +55,8 @@ impl Default for Setup {
             // Generous outside the silence test: a shared VM can stall a process for tens of ms.
             silence_timeout_ms: 400.0,
             extra_args: Vec::new(),
+            extra_policy: "",
+            extra_safety: "",
             extra_toml: "",
         }
     }
@@ -61,8 +71,13 @@ fn start(setup: Setup) -> Service {
     std::fs::write(
         &cfg,
         format!(
-            "[policy]\nmodel = {:?}\n[safety]\nsilence_timeout_ms = {}\n[link]\nenabled = false\n{}",
-            setup.model, setup.silence_timeout_ms, setup.extra_toml
+            "[policy]\nmodel = {:?}\n{}\n[safety]\nsilence_timeout_ms = {}\n{}\n\
+             [link]\nenabled = false\n{}",
+            setup.model,
+            setup.extra_policy,
+            setup.silence_timeout_ms,
+            setup.extra_safety,
+            setup.extra_toml
         ),
     )
     .unwrap();
@@ -92,6 +107,7 @@ fn start(setup: Setup) -> Service {
         _turn: turn,
         plant,
         child: Some(child),
+        walkers: RefCell::new(Vec::new()),
         instance,
         _dir: dir,
     };
@@ -156,10 +172,38 @@ impl Service {
 
     fn walk(&self) {
         self.stand();
-        assert!(
-            self.ok(&["walk", "--vx", "0.2", "--for", "10"])
-                .contains("mode Locomotion")
-        );
+        self.walk_in_background(&["--vx", "0.2", "--for", "60"]);
+    }
+
+    /// Starts `himha walk ARGS` (it runs for `--for` seconds, renewing its command) and waits
+    /// until the service walks.
+    fn walk_in_background(&self, args: &[&str]) -> u32 {
+        let child = Command::new(BIN)
+            .arg("walk")
+            .args(args)
+            .args(["--instance", &self.instance])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let pid = child.id();
+        self.walkers.borrow_mut().push(child);
+        self.wait("the walk to start", Duration::from_secs(5), |s| {
+            let v = s.must_status();
+            v["mode"] == "Locomotion" || v["mode"] == "Docking"
+        });
+        pid
+    }
+
+    /// The output and exit code of a background walk that has ended.
+    fn walker_output(&self, pid: u32) -> (Option<i32>, String) {
+        let mut walkers = self.walkers.borrow_mut();
+        let k = walkers.iter().position(|c| c.id() == pid).unwrap();
+        let out = walkers.swap_remove(k).wait_with_output().unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+        )
     }
 
     /// Time until the plant's last command is a damping frame.
@@ -181,6 +225,10 @@ impl Service {
 
 impl Drop for Service {
     fn drop(&mut self) {
+        for mut w in self.walkers.borrow_mut().drain(..) {
+            let _ = w.kill();
+            let _ = w.wait();
+        }
         // SIGTERM first, so the service ends in damping and releases its shared memory.
         if let Some(mut c) = self.child.take() {
             // SAFETY: plain kill(2) on our own child.
@@ -292,9 +340,7 @@ fn an_expired_docking_lease_holds_the_posture_at_zero_velocity() {
 fn velocity_commands_are_limited_and_time_out_to_zero() {
     let s = start(Setup::default());
     s.stand();
-    s.ok(&[
-        "walk", "--vx", "5", "--vy", "-0.2", "--wz", "0.4", "--for", "0.6",
-    ]);
+    s.walk_in_background(&["--vx", "5", "--vy", "-0.2", "--wz", "0.4", "--for", "0.6"]);
     let v = s.must_status();
     assert_eq!(v["command"][0], 1.0, "clamped to command.max_vx_mps: {v}");
     assert!((v["command"][1].as_f64().unwrap() + 0.2).abs() < 1e-6);
@@ -308,16 +354,17 @@ fn trip_test(
     setup: Setup,
     inject: impl FnOnce(&Service),
     cause: &str,
-    within: Duration,
+    within: std::ops::RangeInclusive<Duration>,
 ) -> Service {
     let s = start(setup);
     s.walk();
     std::thread::sleep(Duration::from_millis(300));
     assert!(!is_damping(&s.plant.status().last_cmd.unwrap()));
+    let t0 = Instant::now();
     inject(&s);
-    let t = s.time_to_damping(Duration::from_secs(2));
+    let t = t0.elapsed() + s.time_to_damping(Duration::from_secs(3));
     assert!(
-        t <= within,
+        within.contains(&t),
         "{cause}: damping after {t:?}, allowed {within:?}"
     );
     s.wait("the trip to show", Duration::from_secs(2), |s| {
@@ -332,10 +379,12 @@ fn trip_test(
 }
 
 #[test]
-fn robot_silence_trips_to_damping_within_the_timeout() {
+fn robot_silence_trips_to_damping_not_before_the_timeout_and_soon_after() {
+    // 600 ms: long enough that the machine's stalls (tens of ms) fit in the slack on both
+    // sides, and a timeout of half or twice the configured one falls outside.
     let s = trip_test(
         Setup {
-            silence_timeout_ms: 150.0,
+            silence_timeout_ms: 600.0,
             ..Setup::default()
         },
         |s| {
@@ -346,8 +395,14 @@ fn robot_silence_trips_to_damping_within_the_timeout() {
             })
         },
         "silence",
-        // The timeout + one tick + scheduling slack for a shared machine.
-        Duration::from_millis(350),
+        // Early: only if the plant had already stalled before it was silenced. Late: the
+        // timeout + a tick + scheduling slack for a shared machine, well short of 2 x 600 ms.
+        Duration::from_millis(500)..=Duration::from_millis(1050),
+    );
+    let v = s.must_status();
+    assert!(
+        v["trip_value"].as_f64().unwrap() >= 0.6,
+        "silence measured at the trip: {v}"
     );
     let out = s.cli(&["clear"]);
     assert_eq!(out.status.code(), Some(2));
@@ -366,7 +421,7 @@ fn a_fall_trips_to_damping() {
         Setup::default(),
         |s| s.plant.set_tilt_deg(0.0, 60.0),
         "fall",
-        Duration::from_millis(250),
+        Duration::ZERO..=Duration::from_millis(250),
     );
     let out = s.cli(&["clear"]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("still tilted"));
@@ -386,7 +441,7 @@ fn a_joint_outside_its_limits_trips_to_damping() {
         Setup::default(),
         |s| s.plant.hold_joint(2, Some(-0.3)),
         "joint-limit",
-        Duration::from_millis(250),
+        Duration::ZERO..=Duration::from_millis(250),
     );
     assert_eq!(s.must_status()["trip_joint"], "FR_calf");
 }
@@ -402,7 +457,7 @@ fn a_policy_nan_trips_to_damping_and_never_reaches_the_wire() {
             s.ok(&["dock", "on", "--lease", "10"]);
         },
         "non-finite",
-        Duration::from_millis(250),
+        Duration::ZERO..=Duration::from_millis(250),
     );
     let p = s.plant.status();
     assert_eq!(p.rejected_commands, 0, "every frame decoded");
@@ -425,7 +480,7 @@ fn the_remote_estop_trips_to_damping() {
             })
         },
         "remote-estop",
-        Duration::from_millis(250),
+        Duration::ZERO..=Duration::from_millis(250),
     );
 }
 
@@ -437,7 +492,7 @@ fn the_cli_estop_trips_to_damping() {
             assert!(s.ok(&["damp"]).contains("damp: mode Damping"));
         },
         "cli-estop",
-        Duration::from_millis(500),
+        Duration::ZERO..=Duration::from_millis(500),
     );
 }
 
@@ -448,7 +503,9 @@ fn dry_run_sends_only_damping_frames() {
         ..Setup::default()
     });
     s.stand();
-    s.ok(&["walk", "--vx", "0.3"]);
+    // Nothing moved, so the legs still hang near the calves' stops and walking may trip
+    // joint-limit: either way, nothing but damping leaves.
+    s.cli(&["walk", "--vx", "0.3", "--for", "0.3"]);
     std::thread::sleep(Duration::from_millis(300));
     let p = s.plant.status();
     assert_eq!(p.driving_commands, 0);
@@ -532,4 +589,210 @@ fn the_remote_sticks_drive_the_velocity_command_while_deflected() {
     s.wait("the CLI command back", Duration::from_secs(2), |s| {
         (s.must_status()["command"][0].as_f64().unwrap() - 0.2).abs() < 1e-6
     });
+}
+
+#[test]
+fn a_robot_stopped_by_stand_stays_still_when_docking_is_asked_for() {
+    let s = start(Setup::default());
+    s.stand();
+    let walker = s.walk_in_background(&["--vx", "0.5", "--for", "60"]);
+    s.wait("the walk command", Duration::from_secs(2), |s| {
+        s.must_status()["command"][0] == 0.5
+    });
+    s.ok(&["stand"]);
+    s.wait("the still stand", Duration::from_secs(5), |s| {
+        s.must_status()["ramp_done"] == true
+    });
+    assert!(
+        s.ok(&["dock", "on", "--lease", "30"])
+            .contains("mode Docking")
+    );
+    for _ in 0..25 {
+        let v = s.must_status();
+        assert_eq!(v["mode"], "Docking");
+        assert_eq!(v["command"], serde_json::json!([0.0, 0.0, 0.0]), "{v}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The walk's own process learned that its command ended, said so and failed.
+    let (code, out) = s.walker_output(walker);
+    assert_eq!(code, Some(2), "{out}");
+    assert!(out.contains("velocity command has ended"), "{out}");
+    // The same after damp, clear, stand.
+    s.ok(&["dock", "off"]);
+    s.walk_in_background(&["--vx", "0.5", "--for", "60"]);
+    s.ok(&["damp"]);
+    s.ok(&["clear"]);
+    s.stand();
+    s.ok(&["dock", "on", "--lease", "30"]);
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(
+        s.must_status()["command"],
+        serde_json::json!([0.0, 0.0, 0.0])
+    );
+}
+
+#[test]
+fn a_walk_whose_sender_dies_stops_within_the_command_timeout() {
+    let s = start(Setup {
+        extra_toml: "[command]\ntimeout_s = 0.5\n",
+        ..Setup::default()
+    });
+    s.stand();
+    let walker = s.walk_in_background(&["--vx", "0.4", "--for", "60"]);
+    // Renewed well past the timeout.
+    std::thread::sleep(Duration::from_millis(1500));
+    let v = s.must_status();
+    assert!(
+        (v["command"][0].as_f64().unwrap() - 0.4).abs() < 1e-6,
+        "{v}"
+    );
+    // SAFETY: plain kill(2) on our own child: Ctrl-C, a crash, a lost terminal.
+    unsafe { libc::kill(walker as i32, libc::SIGKILL) };
+    let t0 = Instant::now();
+    s.wait("the command to lapse", Duration::from_secs(3), |s| {
+        s.must_status()["command"][0] == 0.0
+    });
+    // 0.5 s after the last renewal (sent at most 0.1 s before the kill) + slack.
+    assert!(
+        t0.elapsed() < Duration::from_millis(1200),
+        "{:?}",
+        t0.elapsed()
+    );
+    assert_eq!(s.must_status()["mode"], "Locomotion");
+    // A walk that runs its course ends at zero, exit 0.
+    let t0 = Instant::now();
+    s.ok(&["walk", "--vx", "0.3", "--for", "0.8"]);
+    assert!(t0.elapsed() >= Duration::from_millis(800));
+    s.wait("the command to end", Duration::from_secs(2), |s| {
+        s.must_status()["command"][0] == 0.0
+    });
+}
+
+#[test]
+fn a_non_finite_state_frame_trips_at_once_as_bad_state() {
+    let s = trip_test(
+        Setup::default(),
+        |s| {
+            s.plant.set_faults(FaultConfig {
+                nan_probability: 1.0,
+                ..FaultConfig::default()
+            })
+        },
+        "bad-state",
+        // Not the silence timeout (400 ms): the first such frame.
+        Duration::ZERO..=Duration::from_millis(250),
+    );
+    let v = s.must_status();
+    assert!(v["link"]["non_finite"].as_u64().unwrap() > 0, "{v}");
+    let out = s.cli(&["clear"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("implausible states"),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    s.plant.set_faults(FaultConfig::default());
+    std::thread::sleep(Duration::from_millis(600));
+    s.ok(&["clear"]);
+}
+
+#[test]
+fn power_protect_trips_the_running_service_to_damping() {
+    // A low limit the stand-up ramp exceeds: Σ|τ·dq| above 10 W for more than 5 ticks.
+    let s = start(Setup {
+        extra_safety: "power_limit_w = 10.0\npower_trip_count = 5\n",
+        ..Setup::default()
+    });
+    s.ok(&["stand"]);
+    s.time_to_damping(Duration::from_secs(3));
+    s.wait("the trip to show", Duration::from_secs(2), |s| {
+        let v = s.must_status();
+        v["trip"] == "power" && v["mode"] == "Damping"
+    });
+    let v = s.must_status();
+    assert!(v["trip_value"].as_f64().unwrap() > 10.0, "{v}");
+    // Damping, not an exit: the service keeps answering and sending damping frames.
+    let before = s.plant.status().commands;
+    std::thread::sleep(Duration::from_millis(300));
+    let p = s.plant.status();
+    assert!(p.commands > before + 50, "{} -> {}", before, p.commands);
+    assert!(is_damping(&p.last_cmd.unwrap()));
+    let out = s.cli(&["stand"]);
+    assert_eq!(out.status.code(), Some(2));
+}
+
+#[test]
+fn motor_side_pd_walks_with_targets_and_gains_on_the_wire() {
+    let s = start(Setup {
+        extra_policy: "pd = \"motor\"\n",
+        ..Setup::default()
+    });
+    s.walk();
+    s.wait("policy steps", Duration::from_secs(3), |s| {
+        s.must_status()["policy_steps"].as_u64().unwrap() > 20
+    });
+    let p = s.plant.status();
+    let c = p.last_cmd.unwrap();
+    for (i, m) in c.motors[..12].iter().enumerate() {
+        assert_eq!(m.mode, himha::robot::wire::MODE_SERVO);
+        assert_eq!((m.kp, m.kd, m.tau_nm), (40.0, 2.0, 0.0), "joint {i}: {m:?}");
+        assert!(
+            m.q_rad.is_finite() && m.q_rad.abs() < 4.0,
+            "joint {i}: {m:?}"
+        );
+    }
+    let v = s.must_status();
+    assert_eq!(v["mode"], "Locomotion");
+    assert_eq!(v["trip"], Value::Null, "{v}");
+    // The motors follow: the plant's joints stay near what was asked.
+    for i in 0..12 {
+        let target = v["q_target_rad"][i].as_f64().unwrap();
+        assert!(
+            (p.q_rad[i] - target).abs() < 0.6,
+            "joint {i}: {} vs {target}",
+            p.q_rad[i]
+        );
+    }
+    s.ok(&["damp"]);
+    s.time_to_damping(Duration::from_millis(500));
+}
+
+#[test]
+fn shutdown_keeps_damping_until_the_legs_rest_then_exits() {
+    let mut s = start(Setup::default());
+    s.stand();
+    let child = s.child.take().unwrap();
+    // SAFETY: plain kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let t0 = Instant::now();
+    let mut child = child;
+    let mut last_count = s.plant.status().commands;
+    let mut last_at = t0;
+    while child.try_wait().unwrap().is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(5), "no exit");
+        let p = s.plant.status();
+        if p.commands != last_count {
+            last_count = p.commands;
+            last_at = Instant::now();
+            if t0.elapsed() > Duration::from_millis(50) {
+                assert!(
+                    is_damping(&p.last_cmd.unwrap()),
+                    "after SIGTERM: damping only"
+                );
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let damped_for = last_at - t0;
+    // safety.shutdown_damping_s = 1 s by default.
+    assert!(
+        damped_for >= Duration::from_millis(900),
+        "damping for {damped_for:?}"
+    );
+    assert!(
+        t0.elapsed() < Duration::from_secs(4),
+        "exit after {:?}",
+        t0.elapsed()
+    );
+    assert!(child.wait().unwrap().success());
 }
