@@ -19,8 +19,9 @@ from pathlib import Path
 
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
-typesys = pytest.importorskip("rosbags.typesys")
+# A missing interop dependency is a broken CI, not a pass: import, do not skip.
+import zenoh  # noqa: E402
+from rosbags import typesys  # noqa: E402
 
 from conftest import REPO_ROOT  # noqa: E402
 
