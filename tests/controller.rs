@@ -1,5 +1,6 @@
 //! The mode machine tick by tick, on synthetic states and the real test network: allowed and
 //! refused edges with their reasons, the 50 Hz policy cadence, sitting down, latching.
+#![allow(clippy::needless_range_loop)] // joint loops index several arrays at once
 
 use std::path::PathBuf;
 
@@ -281,7 +282,8 @@ fn a_trip_ends_the_velocity_command() {
     accepted(&mut c, &st, WALK);
     ticks(&mut c, &st, 20);
     let mut tilted = st;
-    tilted.imu.quaternion_wxyz = [0.7071068, 0.7071068, 0.0, 0.0];
+    let h = std::f32::consts::FRAC_1_SQRT_2;
+    tilted.imu.quaternion_wxyz = [h, h, 0.0, 0.0];
     ticks(&mut c, &tilted, 1);
     assert_eq!(c.supervisor().latched().unwrap().cause, TripCause::Fall);
     accepted(&mut c, &st, Request::Clear);
@@ -582,4 +584,129 @@ fn an_implausible_state_frame_trips_at_once_with_its_own_cause() {
             .iter()
             .all(|m| m.kp == 0.0 && m.tau_nm == 0.0)
     );
+}
+
+#[test]
+fn remote_blocks_from_the_independent_encoder_drive_the_estop_and_the_sticks() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/remote_blocks.json");
+    let f: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let cases = f["cases"].as_array().unwrap();
+    assert!(cases.len() >= 8);
+    let cfg = config();
+    for case in cases {
+        let name = case["name"].as_str().unwrap();
+        let hex = case["hex"].as_str().unwrap();
+        let bytes: Vec<u8> = (0..hex.len())
+            .step_by(2)
+            .map(|k| u8::from_str_radix(&hex[k..k + 2], 16).unwrap())
+            .collect();
+        let held: Vec<&str> = case["buttons"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|b| b.as_str().unwrap())
+            .collect();
+        let estop = held.contains(&"L2") && held.contains(&"B");
+        let stick = |k: &str| case[k].as_f64().unwrap() as f32;
+        let mut st = standing();
+        st.wireless_remote = bytes.try_into().unwrap();
+
+        // The e-stop works in every mode, Passive included.
+        let mut c = controller();
+        c.tick(&input(&st));
+        assert_eq!(
+            c.supervisor().latched().map(|t| t.cause),
+            estop.then_some(TripCause::RemoteEstop),
+            "{name}: Passive"
+        );
+
+        // Walking: the e-stop damps; deflected sticks take over the CLI's command.
+        let (mut c, _) = walking();
+        let f = c.tick(&input(&st));
+        if estop {
+            assert!(f.is_damping(), "{name}");
+            continue;
+        }
+        assert!(c.supervisor().latched().is_none(), "{name}");
+        let sticks = [stick("ly"), -stick("lx"), -stick("rx")];
+        let want = if sticks.iter().any(|s| s.abs() > cfg.command.remote_deadband) {
+            let max = [
+                cfg.command.max_vx_mps,
+                cfg.command.max_vy_mps,
+                cfg.command.max_wz_radps,
+            ];
+            std::array::from_fn(|k| sticks[k] * max[k])
+        } else {
+            [0.5, 0.0, 0.0]
+        };
+        let got = command(&c, &st);
+        for k in 0..3 {
+            assert!(
+                (got[k] - want[k]).abs() < 1e-6,
+                "{name}: {got:?} vs {want:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_custom_joint_order_reaches_the_observation_and_the_targets() {
+    use himha::control::policy_step::PolicyRunner;
+    use himha::policy::observation::ObsInput;
+    use himha::robot::joints::Sdk;
+    // A cycle, not its own inverse: policy joint i is SDK joint (i + 4) % 12. A builder or a
+    // target mapping that used the inverse permutation would put values on other joints.
+    let order: [usize; 12] = std::array::from_fn(|i| (i + 4) % 12);
+    let mut cfg = config();
+    cfg.joints.sdk_index_of_policy = order;
+    cfg.policy.model = "../tests/fixtures/no_metadata.onnx".into();
+    // Actions clipped well below the observation clip.
+    cfg.policy.clip_actions = 0.2;
+    cfg.policy.clip_obs = 100.0;
+    cfg.validate().unwrap();
+    let (engine, contract) = OnnxPolicy::load(&cfg.resolve(&cfg.policy.model), &cfg).unwrap();
+    assert_eq!(contract.clip_actions, 0.2);
+    let mut runner = PolicyRunner::new(engine, contract.clone(), &cfg);
+    let q_sdk: [f32; 12] = std::array::from_fn(|i| [0.0, 0.8, -1.5][i % 3] + 0.01 * i as f32);
+    let input = ObsInput {
+        quaternion_wxyz: [1.0, 0.0, 0.0, 0.0],
+        gyroscope_radps: [0.0; 3],
+        q_rad: Sdk(q_sdk),
+        dq_radps: Sdk(std::array::from_fn(|i| 0.1 * i as f32)),
+    };
+    let out = *runner.step(&input, [0.2, 0.0, 0.0], false).unwrap();
+    let obs = runner.obs_history().to_vec();
+    // One-step layout: command 3, ang vel 3, gravity 3, dof pos 12, dof vel 12, action 12.
+    let default = contract.default_pose.0;
+    for i in 0..12 {
+        let want_pos = (q_sdk[order[i]] - default[i]) * cfg.policy.obs_scales.dof_pos;
+        assert!((obs[9 + i] - want_pos).abs() < 1e-6, "dof_pos[{i}]");
+        let want_vel = 0.1 * order[i] as f32 * cfg.policy.obs_scales.dof_vel;
+        assert!((obs[21 + i] - want_vel).abs() < 1e-6, "dof_vel[{i}]");
+    }
+    // The random network's actions exceed 0.2 here; each is clipped to it, and
+    // policy joint i's action moves SDK joint order[i].
+    let a = out.actions.0;
+    assert!(a.iter().all(|x| x.abs() <= 0.2 + 1e-7), "{a:?}");
+    assert!(
+        a.iter().any(|x| x.abs() == 0.2),
+        "no action reached the clip: {a:?}"
+    );
+    let limits = himha::control::pd::JointLimits::from_config(&cfg.joints);
+    for i in 0..12 {
+        let j = order[i];
+        let want = (default[i] + cfg.policy.action_scale * a[i])
+            .clamp(limits.q_min_rad.0[j], limits.q_max_rad.0[j]);
+        assert!(
+            (out.q_target.0[j] - want).abs() < 1e-6,
+            "policy {i} -> SDK {j}"
+        );
+    }
+    // The clipped action is the next step's last-action term.
+    runner.step(&input, [0.2, 0.0, 0.0], false).unwrap();
+    let obs = runner.obs_history();
+    for i in 0..12 {
+        assert!((obs[33 + i] - a[i]).abs() < 1e-6, "last action[{i}]");
+    }
 }

@@ -194,3 +194,47 @@ fn garbage_from_the_robot_address_never_panics_the_link() {
     );
     assert!(link.latest().is_none());
 }
+
+#[test]
+fn a_quaternion_far_from_unit_length_is_refused_and_counted() {
+    use himha::robot::udp::Implausible;
+    use himha::robot::wire::{LOWSTATE_LEN, LowState};
+    // A hand-made robot: a plain UDP socket sending well-formed frames (CRC fine).
+    let robot = std::net::UdpSocket::bind(loopback()).unwrap();
+    let mut link = RobotLink::open(loopback(), robot.local_addr().unwrap()).unwrap();
+    let to = link.local_addr().unwrap();
+    let send = |quat: [f32; 4], q0: f32| {
+        let mut st = LowState::default();
+        st.imu.quaternion_wxyz = quat;
+        st.motors[0].q_rad = q0;
+        let mut buf = [0u8; LOWSTATE_LEN];
+        st.encode(&mut buf);
+        robot.send_to(&buf, to).unwrap();
+    };
+    let poll_until = |link: &mut RobotLink, done: &dyn Fn(&RobotLink) -> bool| {
+        let t0 = Instant::now();
+        while !done(link) {
+            link.poll();
+            assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", link.stats());
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    };
+    send([1.0, 0.0, 0.0, 0.0], 0.25);
+    poll_until(&mut link, &|l| l.stats().accepted == 1);
+    send([0.0; 4], 0.5); // all zeros: no attitude at all
+    send([0.6, 0.0, 0.0, 0.0], 0.5); // norm 0.6
+    send([0.0, 0.0, f32::NAN, 0.0], 0.5);
+    poll_until(&mut link, &|l| l.stats().implausible() == 3);
+    let s = link.stats();
+    assert_eq!((s.bad_quaternion, s.non_finite, s.accepted), (2, 1, 1));
+    assert_eq!(s.rejected(), 3);
+    assert_eq!(
+        link.latest().unwrap().motors[0].q_rad,
+        0.25,
+        "the last good state kept"
+    );
+    assert_eq!(link.last_implausible(), Some(Implausible::NonFinite));
+    // A unit quaternion with float rounding is fine.
+    send([0.5, 0.5, 0.5, 0.50001], 0.75);
+    poll_until(&mut link, &|l| l.stats().accepted == 2);
+}
