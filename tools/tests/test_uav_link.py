@@ -285,7 +285,8 @@ def test_a_ros2_bool_docks_the_robot_and_the_status_is_a_ros2_string(sim_factory
         r = sim.cli("stand")
         assert r.returncode == 0, r.stdout + r.stderr
         sim.wait_state("the stand", lambda s: s["ramp_done"])
-        r = sim.cli("walk", "--vx", "0", "--for", "60")
+        # `walk` runs in the foreground for --for; a short one leaves the robot in Locomotion.
+        r = sim.cli("walk", "--vx", "0", "--for", "0.2")
         assert r.returncode == 0, r.stdout + r.stderr
         sim.wait_state("Locomotion", lambda s: s["mode"] == "Locomotion")
         assert len(uav.messages(IMU_KEY)) == 0
