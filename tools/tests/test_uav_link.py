@@ -19,8 +19,9 @@ from pathlib import Path
 
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
-typesys = pytest.importorskip("rosbags.typesys")
+# A missing interop dependency is a broken CI, not a pass: import, do not skip.
+import zenoh  # noqa: E402
+from rosbags import typesys  # noqa: E402
 
 from conftest import REPO_ROOT  # noqa: E402
 
@@ -284,7 +285,8 @@ def test_a_ros2_bool_docks_the_robot_and_the_status_is_a_ros2_string(sim_factory
         r = sim.cli("stand")
         assert r.returncode == 0, r.stdout + r.stderr
         sim.wait_state("the stand", lambda s: s["ramp_done"])
-        r = sim.cli("walk", "--vx", "0", "--for", "60")
+        # `walk` runs in the foreground for --for; a short one leaves the robot in Locomotion.
+        r = sim.cli("walk", "--vx", "0", "--for", "0.2")
         assert r.returncode == 0, r.stdout + r.stderr
         sim.wait_state("Locomotion", lambda s: s["mode"] == "Locomotion")
         assert len(uav.messages(IMU_KEY)) == 0
