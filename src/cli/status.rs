@@ -1,0 +1,122 @@
+//! `himha status`: the running service's state, once or watched.
+
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use serde_json::json;
+
+use himha::control::{Mode, TripCause, signals};
+use himha::ipc::service::{self as ipcsvc, IpcError};
+use himha::ipc::types::LocoState;
+use himha::robot::joints::SDK_JOINT_NAMES;
+
+pub fn mode_name(m: u8) -> &'static str {
+    Mode::from_u8(m).map_or("?", |m| m.name())
+}
+
+pub fn state_json(s: &LocoState) -> serde_json::Value {
+    let trip = TripCause::from_u8(s.trip_cause).map(|c| c.name());
+    json!({
+        "tick": s.tick,
+        "time_s": s.time_ns as f64 * 1e-9,
+        "mode": mode_name(s.mode),
+        "docking": s.docking,
+        "lease_valid": s.lease_valid != 0,
+        "lease_expired": s.lease_expired != 0,
+        "ramp_done": s.ramp_done != 0,
+        "robot_ok": s.robot_ok != 0,
+        "state_age_ms": s.state_age_s * 1e3,
+        "dry_run": s.dry_run != 0,
+        "trip": trip,
+        "trip_joint": (s.trip_joint < 12).then(|| SDK_JOINT_NAMES[s.trip_joint as usize]),
+        "trip_value": s.trip_value,
+        "trips": s.trips,
+        "command": s.command,
+        "est_vel_mps": s.est_vel_mps,
+        "quaternion_wxyz": s.quaternion_wxyz,
+        "gyroscope_radps": s.gyroscope_radps,
+        "rpy_rad": s.rpy_rad,
+        "q_rad": s.q_rad,
+        "dq_radps": s.dq_radps,
+        "tau_est_nm": s.tau_est_nm,
+        "q_target_rad": s.q_target_rad,
+        "tau_cmd_nm": s.tau_cmd_nm,
+        "policy_steps": s.policy_steps,
+        "obs_docking_signal": if s.obs_len >= 46 { Some(s.obs[45]) } else { None },
+        "power_w": s.power_w,
+        "loop": {"late_ticks": s.late_ticks, "overruns": s.overruns, "compute_us": s.compute_ns as f64 / 1e3,
+                 "period_us": s.period_ns as f64 / 1e3, "snapshots_dropped": s.snapshots_dropped},
+        "link": {"datagrams": s.datagrams, "accepted": s.accepted, "wrong_length": s.wrong_length,
+                 "wrong_level": s.wrong_level, "bad_crc": s.bad_crc, "old_firmware": s.old_firmware,
+                 "non_finite": s.non_finite, "sent": s.sent, "send_errors": s.send_errors},
+    })
+}
+
+pub fn status_line(s: &LocoState) -> String {
+    let trip = TripCause::from_u8(s.trip_cause)
+        .map(|c| format!("  TRIP {} (latched)", c.name()))
+        .unwrap_or_default();
+    let lease = if s.docking != 0 {
+        if s.lease_valid != 0 {
+            " lease ok"
+        } else {
+            " lease EXPIRED (holding, zero velocity)"
+        }
+    } else {
+        ""
+    };
+    format!(
+        "mode {:<10} D={}{lease} robot {} cmd [{:+.2} {:+.2} {:+.2}] est_vel [{:+.2} {:+.2} {:+.2}] m/s  rpy [{:+.3} {:+.3}] rad  steps {}  late {}{trip}",
+        mode_name(s.mode),
+        s.docking,
+        if s.robot_ok != 0 { "ok" } else { "SILENT" },
+        s.command[0],
+        s.command[1],
+        s.command[2],
+        s.est_vel_mps[0],
+        s.est_vel_mps[1],
+        s.est_vel_mps[2],
+        s.rpy_rad[0],
+        s.rpy_rad[1],
+        s.policy_steps,
+        s.late_ticks,
+    )
+}
+
+pub fn status(instance: &str, as_json: bool, watch: bool) -> Result<i32> {
+    if !watch {
+        let s = ipcsvc::latest_state(instance, Duration::from_millis(500))?;
+        if as_json {
+            println!("{}", serde_json::to_string_pretty(&state_json(&s))?);
+        } else {
+            println!("{}", status_line(&s));
+        }
+        return Ok(0);
+    }
+    signals::install();
+    let node = ipcsvc::node(instance, &format!("himha_watch_{}", std::process::id()))?;
+    let sub = ipcsvc::state_subscriber(&node, instance, 8)?;
+    let mut last_print = Instant::now() - Duration::from_secs(1);
+    let mut last_seen = Instant::now();
+    while !signals::received() {
+        let mut latest = None;
+        while let Some(s) = sub.receive().map_err(|e| anyhow::anyhow!("{e}"))? {
+            latest = Some(*s.payload());
+        }
+        if let Some(s) = latest {
+            last_seen = Instant::now();
+            if last_print.elapsed() >= Duration::from_millis(200) {
+                last_print = Instant::now();
+                if as_json {
+                    println!("{}", serde_json::to_string(&state_json(&s))?);
+                } else {
+                    println!("{}", status_line(&s));
+                }
+            }
+        } else if last_seen.elapsed() > Duration::from_secs(2) {
+            return Err(IpcError::NoService(instance.to_owned()).into());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Ok(0)
+}
