@@ -229,11 +229,29 @@ pub struct LinkConfig {
     pub status_format: String,
 }
 
-/// The stub leg plant: an Aliengo hanging on a test stand.
+/// Which physics runs behind the plant's UDP server.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum PlantPhysics {
+    /// An Aliengo hanging on a test stand (fixed trunk, per-joint dynamics).
+    Stub,
+    /// The whole Aliengo in MuJoCo on a scene.
+    Mujoco,
+}
+
+/// A plant: the robot's side of the protocol. The keys above `[plant.mujoco]` are the stub's,
+/// except `physics`, `command_latency_ms`, `truth_rate_hz`, `gyro_noise_std_radps`, `seed` and
+/// `faults`, which both plants use.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct PlantConfig {
-    /// Physics rate; the plant integrates several substeps per command.
+    pub physics: PlantPhysics,
+    /// A command reaches the motors this long after it arrives (the reply is not delayed).
+    pub command_latency_ms: f64,
+    /// Rate of the ground truth the plant publishes (MuJoCo plant).
+    pub truth_rate_hz: f64,
+    /// Stub physics rate; the plant integrates several substeps per command. The MuJoCo plant
+    /// steps at the model's own timestep (1 ms in the shipped model).
     pub physics_rate_hz: f64,
     /// Stand orientation, degrees.
     pub tilt_roll_deg: f32,
@@ -247,6 +265,21 @@ pub struct PlantConfig {
     pub initial_pose_rad: PerJoint,
     pub seed: u64,
     pub faults: FaultConfig,
+    pub mujoco: MujocoConfig,
+}
+
+/// The MuJoCo plant.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct MujocoConfig {
+    /// The MJCF model, relative to this file (the one the trainer uses too).
+    pub model: PathBuf,
+    /// `flat`, `slope:<deg>`, `stairs:<step cm>`, `track:stairs` or `track:slopes`.
+    pub scene: String,
+    /// Sliding friction coefficient of the ground and terrain.
+    pub ground_friction: f64,
+    /// Simulated time the dropped robot settles for before the plant answers.
+    pub settle_s: f64,
 }
 
 /// The flight recorder (`himha record`; started by `himha run` when enabled).
@@ -507,6 +540,9 @@ impl Default for LinkConfig {
 impl Default for PlantConfig {
     fn default() -> Self {
         PlantConfig {
+            physics: PlantPhysics::Stub,
+            command_latency_ms: 0.0,
+            truth_rate_hz: 200.0,
             physics_rate_hz: 2000.0,
             tilt_roll_deg: 0.0,
             tilt_pitch_deg: 0.0,
@@ -517,6 +553,18 @@ impl Default for PlantConfig {
             initial_pose_rad: PerJoint::new(0.0, 0.0, -0.7),
             seed: 1,
             faults: FaultConfig::default(),
+            mujoco: MujocoConfig::default(),
+        }
+    }
+}
+
+impl Default for MujocoConfig {
+    fn default() -> Self {
+        MujocoConfig {
+            model: PathBuf::from("../assets/aliengo/aliengo.xml"),
+            scene: "flat".into(),
+            ground_friction: 1.0,
+            settle_s: 1.5,
         }
     }
 }
@@ -858,6 +906,24 @@ impl Config {
 
         let pl = &self.plant;
         p.range("plant.physics_rate_hz", pl.physics_rate_hz, 500.0, 20000.0);
+        p.range(
+            "plant.command_latency_ms",
+            pl.command_latency_ms,
+            0.0,
+            100.0,
+        );
+        p.range("plant.truth_rate_hz", pl.truth_rate_hz, 1.0, 1000.0);
+        let mj = &pl.mujoco;
+        if let Err(e) = mj.scene.parse::<crate::plant::Scene>() {
+            p.push(format!("plant.mujoco.scene: {e}"));
+        }
+        p.range(
+            "plant.mujoco.ground_friction",
+            mj.ground_friction,
+            0.05,
+            3.0,
+        );
+        p.range("plant.mujoco.settle_s", mj.settle_s, 0.0, 10.0);
         p.range("plant.tilt_roll_deg", pl.tilt_roll_deg as f64, -60.0, 60.0);
         p.range(
             "plant.tilt_pitch_deg",

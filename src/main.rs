@@ -10,6 +10,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Parser, Subcommand, ValueEnum};
 
+use himha::config::PlantPhysics;
 use himha::ipc::types::kind;
 
 use cli::request::request;
@@ -39,7 +40,7 @@ enum Cmd {
         #[arg(long, value_name = "S")]
         duration: Option<f64>,
     },
-    /// The service plus the stub leg plant on loopback, with a scripted session and a summary.
+    /// The service plus a plant (stub or MuJoCo) on loopback, with a scripted session and a summary.
     Sim {
         #[arg(long, value_name = "FILE", default_value = "config/sim.toml")]
         config: PathBuf,
@@ -50,14 +51,28 @@ enum Cmd {
         /// `demo` stands, walks, docks and sits; `none` waits for CLI commands.
         #[arg(long, value_enum, default_value_t = Script::Demo)]
         script: Script,
+        #[command(flatten)]
+        plant: cli::sim::PlantArgs,
+        /// Write the run's summary as JSON to this file.
+        #[arg(long, value_name = "FILE")]
+        summary_json: Option<PathBuf>,
     },
-    /// The stub leg plant alone: the robot's side of the protocol on robot.address.
+    /// A plant alone: the robot's side of the protocol on robot.address.
     Plant {
         #[arg(long, value_name = "FILE")]
         config: PathBuf,
         /// Listen here instead of robot.address.
         #[arg(long, value_name = "HOST:PORT")]
         bind: Option<SocketAddr>,
+        /// The physics (overrides plant.physics).
+        #[arg(long, value_enum)]
+        physics: Option<PlantPhysics>,
+        /// The MuJoCo scene (overrides plant.mujoco.scene).
+        #[arg(long, value_name = "NAME")]
+        scene: Option<String>,
+        /// The IPC instance the ground truth is published under (overrides ipc.instance).
+        #[arg(long)]
+        instance: Option<String>,
     },
     /// Wire frame tools.
     Wire {
@@ -184,8 +199,31 @@ fn real_main() -> Result<i32> {
             over,
             duration,
             script,
-        } => cli::sim::sim(&config, &over, duration, script),
-        Cmd::Plant { config, bind } => cli::plant::plant(&config, bind),
+            plant,
+            summary_json,
+        } => cli::sim::sim(
+            &config,
+            &over,
+            duration,
+            script,
+            &plant,
+            summary_json.as_deref(),
+        ),
+        Cmd::Plant {
+            config,
+            bind,
+            physics,
+            scene,
+            instance,
+        } => cli::plant::plant(
+            &config,
+            bind,
+            &cli::sim::PlantArgs {
+                plant: physics,
+                scene,
+            },
+            instance,
+        ),
         Cmd::Wire {
             cmd: WireCmd::Decode { file },
         } => cli::wire::decode(&file),

@@ -8,10 +8,12 @@
      The actuators are plain torque motors: the physics plant closes the motor drivers' PD law
      itself on every physics step; a trainer may turn them into PD servos at load time.
      Terrain geoms added by a scene should use class "terrain" (priority 1), so the ground's
-     friction is the one that counts in a foot contact. -->
+     friction is the one that counts in a foot contact.
+     Friction cones are elliptic with impratio 10: with the default pyramidal cones a robot
+     standing still on a 15 degree incline (friction 1.0) crept downhill by 2-3 cm/s. -->
 <mujoco model="aliengo">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.001" integrator="implicitfast" solver="Newton" iterations="20" ls_iterations="20"/>
+  <option timestep="0.001" integrator="implicitfast" solver="Newton" iterations="20" ls_iterations="20" cone="elliptic" impratio="10"/>
   <size memory="4M"/>
 
   <default>

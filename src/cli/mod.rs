@@ -7,6 +7,7 @@ pub mod request;
 pub mod service;
 pub mod sim;
 pub mod status;
+pub mod summary;
 pub mod wire;
 
 use std::net::SocketAddr;

@@ -2,19 +2,49 @@
 //! session driven over the same IPC the CLI uses.
 
 use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use clap::ValueEnum;
+use clap::{Args, ValueEnum};
 
+use himha::config::{Config, PlantPhysics};
+use himha::control::Mode;
 use himha::control::service::run_service;
 use himha::control::signals;
-use himha::ipc::service as ipcsvc;
+use himha::ipc::service::{self as ipcsvc, IpcError};
 use himha::ipc::types::{CommandMsg, kind};
-use himha::plant::PlantHandle;
+use himha::plant::{EstimateError, EstimatePairing, PlantOptions, Scene};
 
 use crate::cli::service::{print_summary, start_link, start_recorder, stop_link, stop_recorder};
 use crate::cli::{Overrides, load_config, options};
+
+/// Which plant, on which scene (over the `[plant]` section).
+#[derive(Args, Clone, Default)]
+pub struct PlantArgs {
+    /// The plant's physics (overrides plant.physics).
+    #[arg(long, value_enum)]
+    pub plant: Option<PlantPhysics>,
+    /// The MuJoCo scene: flat, slope:<deg>, stairs:<step cm>, track:stairs, track:slopes
+    /// (overrides plant.mujoco.scene).
+    #[arg(long, value_name = "NAME")]
+    pub scene: Option<String>,
+}
+
+impl PlantArgs {
+    /// Applies the options; a bad scene name is refused with the list of scenes.
+    pub fn apply(&self, cfg: &mut Config) -> Result<()> {
+        if let Some(p) = self.plant {
+            cfg.plant.physics = p;
+        }
+        if let Some(s) = &self.scene {
+            s.parse::<Scene>().with_context(|| format!("--scene {s}"))?;
+            cfg.plant.mujoco.scene = s.clone();
+        }
+        Ok(())
+    }
+}
 
 #[derive(Clone, Copy, PartialEq, ValueEnum)]
 pub enum Script {
@@ -24,17 +54,29 @@ pub enum Script {
 
 /// The plant on loopback, the service, and (with `--script demo`) a short session driven over
 /// the same IPC the CLI uses.
-pub fn sim(config: &Path, over: &Overrides, duration: f64, script: Script) -> Result<i32> {
+pub fn sim(
+    config: &Path,
+    over: &Overrides,
+    duration: f64,
+    script: Script,
+    plant_args: &PlantArgs,
+    summary_json: Option<&Path>,
+) -> Result<i32> {
     let mut cfg = load_config(config, over)?;
+    plant_args.apply(&mut cfg)?;
     signals::install();
-    let plant = PlantHandle::spawn(&cfg.plant, cfg.robot.address)
-        .with_context(|| format!("stub plant: cannot bind {}", cfg.robot.address))?;
+    let plant = himha::plant::spawn_configured(
+        &cfg,
+        cfg.robot.address,
+        PlantOptions {
+            truth_instance: Some(cfg.ipc.instance.clone()),
+        },
+    )?;
     cfg.robot.address = plant.addr();
     println!(
-        "himha sim: stub plant on {} (stand tilted roll {}°, pitch {}°), policy {}",
+        "himha sim: {} on {}, policy {}",
+        plant.describe(),
         plant.addr(),
-        cfg.plant.tilt_roll_deg,
-        cfg.plant.tilt_pitch_deg,
         cfg.resolve(&cfg.policy.model).display()
     );
     let opts = options(&cfg, Some(duration));
@@ -43,9 +85,16 @@ pub fn sim(config: &Path, over: &Overrides, duration: f64, script: Script) -> Re
         let stand_s = cfg.modes.stand_duration_s as f64;
         std::thread::spawn(move || demo_script(&instance, stand_s, duration))
     });
+    let watch_stop = Arc::new(AtomicBool::new(false));
+    let watcher = (cfg.plant.physics == PlantPhysics::Mujoco).then(|| {
+        let instance = cfg.ipc.instance.clone();
+        let stop = Arc::clone(&watch_stop);
+        std::thread::spawn(move || watch_estimate(&instance, &stop))
+    });
     let link = start_link(&cfg)?;
     let recorder = start_recorder(&cfg)?;
     let summary = run_service(&cfg, opts);
+    watch_stop.store(true, Ordering::Relaxed);
     stop_link(link);
     stop_recorder(recorder);
     let summary = summary?;
@@ -56,6 +105,18 @@ pub fn sim(config: &Path, over: &Overrides, duration: f64, script: Script) -> Re
             Err(_) => println!("demo script panicked"),
         }
     }
+    let estimate = match watcher.map(|w| w.join()) {
+        Some(Ok(Ok(e))) => e.summary(),
+        Some(Ok(Err(e))) => {
+            println!("velocity estimate vs truth: {e}");
+            None
+        }
+        Some(Err(_)) => {
+            println!("velocity estimate watcher panicked");
+            None
+        }
+        None => None,
+    };
     print_summary(&summary);
     let ps = plant.status();
     println!(
@@ -64,11 +125,35 @@ pub fn sim(config: &Path, over: &Overrides, duration: f64, script: Script) -> Re
         ps.replies,
         ps.q_rad.map(|q| (q * 1000.0).round() / 1000.0)
     );
+    let scene = cfg.plant.mujoco.scene.parse::<Scene>().ok();
+    let truth = (ps.truth.is_some()).then(|| plant.truth_stats().summary(scene.as_ref()));
+    if let Some(t) = &truth {
+        println!("{t}");
+    }
+    if let Some(e) = &estimate {
+        println!(
+            "velocity estimate vs truth ({} policy steps): RMS x {:.3}, y {:.3}, z {:.3} m/s, horizontal {:.3} m/s",
+            e.pairs, e.rms_mps[0], e.rms_mps[1], e.rms_mps[2], e.rms_xy_mps
+        );
+    }
+    if let Some(path) = summary_json {
+        let v = crate::cli::summary::run_json(
+            &summary,
+            &cfg,
+            plant.describe(),
+            &ps,
+            truth.as_ref(),
+            estimate.as_ref(),
+        );
+        std::fs::write(path, serde_json::to_string_pretty(&v)? + "\n")
+            .with_context(|| format!("--summary-json {}", path.display()))?;
+        println!("summary -> {}", path.display());
+    }
     plant.stop();
     Ok(0)
 }
 
-pub fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
+fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
     let start = Instant::now();
     let node = loop {
         // The service creates its IPC right after loading the policy.
@@ -137,4 +222,56 @@ pub fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
     at(dock_at + dock_for + 1.0 * scale);
     say(kind::SIT, [0.0; 4])?;
     Ok(())
+}
+
+/// Follows a running service's state and its plant's truth until `stop`, pairing the
+/// velocity estimate of every policy step in Locomotion or Docking with the truth.
+pub fn watch_estimate(
+    instance: &str,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<EstimateError, IpcError> {
+    let node = ipcsvc::node(instance, &format!("himha_estimate_{}", std::process::id()))?;
+    let mut state = None;
+    let mut truth = None;
+    let mut pairing = EstimatePairing::default();
+    let mut estimates: std::collections::VecDeque<(u64, [f64; 3])> = Default::default();
+    while !stop.load(Ordering::Relaxed) {
+        if state.is_none() {
+            state = ipcsvc::state_subscriber(&node, instance, 512).ok();
+        }
+        if truth.is_none() {
+            truth = ipcsvc::truth_subscriber(&node, instance, 512)?;
+        }
+        if let Some(sub) = &truth {
+            while let Ok(Some(t)) = sub.receive() {
+                let t = *t.payload();
+                pairing.add_truth(t.utc_ns, t.vel_body_mps.map(f64::from));
+            }
+        }
+        if let Some(sub) = &state {
+            while let Ok(Some(s)) = sub.receive() {
+                let s = *s.payload();
+                let walking = matches!(
+                    Mode::from_u8(s.mode),
+                    Some(Mode::Locomotion) | Some(Mode::Docking)
+                );
+                if walking && s.policy_ran != 0 && s.state_utc_ns != 0 {
+                    estimates.push_back((s.state_utc_ns, s.est_vel_mps.map(f64::from)));
+                }
+            }
+        }
+        // An estimate waits until the truth around it has arrived.
+        let newest_truth = pairing.newest_truth_ns();
+        while let Some(&(t, e)) = estimates.front() {
+            if t + himha::plant::truth::MAX_PAIR_GAP_NS > newest_truth
+                && !stop.load(Ordering::Relaxed)
+            {
+                break;
+            }
+            estimates.pop_front();
+            pairing.add_estimate(t, e);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Ok(pairing.error)
 }

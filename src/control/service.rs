@@ -59,9 +59,22 @@ pub struct RunSummary {
     pub jitter: Percentiles,
     pub last: LocoState,
     pub events: Vec<String>,
+    /// Every mode entered, with the loop time it was entered at (s).
+    pub modes: Vec<(f64, Mode)>,
+    pub trips: Vec<TripRecord>,
     pub requests: u64,
     pub contract: PolicyContract,
     pub realtime_notes: Vec<String>,
+}
+
+/// A safety trip as the run summary reports it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TripRecord {
+    /// Loop time, s.
+    pub time_s: f64,
+    pub cause: &'static str,
+    pub joint: Option<&'static str>,
+    pub value: f32,
 }
 
 /// Applies SCHED_FIFO, CPU affinity and mlockall to the calling thread, as configured.
@@ -219,6 +232,8 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         jitter: b.jitter.percentiles(),
         last: b.last,
         events: b.events,
+        modes: b.modes,
+        trips: b.trips,
         requests: b.requests,
         contract,
         realtime_notes,
@@ -232,6 +247,8 @@ struct Bridged {
     jitter: Histogram,
     last: LocoState,
     events: Vec<String>,
+    modes: Vec<(f64, Mode)>,
+    trips: Vec<TripRecord>,
     requests: u64,
 }
 
@@ -286,6 +303,8 @@ impl Bridge {
                 jitter: Histogram::default(),
                 last: LocoState::default(),
                 events: Vec::new(),
+                modes: Vec::new(),
+                trips: Vec::new(),
                 requests: 0,
             },
             reported_rejections: 0,
@@ -418,9 +437,23 @@ impl Bridge {
             let mode = Mode::from_u8(s.mode).map_or("?", |m| m.name());
             tracing::info!(tick = s.tick, "mode {mode}");
             self.event(format!("{t:8.3} s  mode {mode}"));
+            if let Some(m) = Mode::from_u8(s.mode)
+                && self.out.modes.len() < MAX_EVENTS
+            {
+                self.out.modes.push((t, m));
+            }
         }
         if s.trip_cause != 0 && s.trip_cause != prev.trip_cause {
             let cause = TripCause::from_u8(s.trip_cause).map_or("?", |c| c.name());
+            if self.out.trips.len() < MAX_EVENTS {
+                self.out.trips.push(TripRecord {
+                    time_s: t,
+                    cause,
+                    joint: (s.trip_joint < 12)
+                        .then(|| crate::robot::joints::SDK_JOINT_NAMES[s.trip_joint as usize]),
+                    value: s.trip_value,
+                });
+            }
             let joint = if s.trip_joint < 12 {
                 format!(
                     " joint {}",

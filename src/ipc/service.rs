@@ -1,6 +1,7 @@
 //! The iceoryx2 services of one himha instance, built the same way by every process:
 //! `himha/<instance>/state` (publish-subscribe, [`LocoState`], every tick) and
-//! `himha/<instance>/command` (request-response, [`CommandMsg`] -> [`ReplyMsg`]).
+//! `himha/<instance>/command` (request-response, [`CommandMsg`] -> [`ReplyMsg`]) and, where a
+//! simulated plant runs, `himha/<instance>/truth` (publish-subscribe, [`PlantTruth`]).
 //! Each instance has its own shared-memory prefix and root folder, so several services (and
 //! parallel tests) on one machine never see each other.
 
@@ -15,10 +16,12 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 
-use crate::ipc::types::{CommandMsg, LocoState, ReplyMsg};
+use crate::ipc::types::{CommandMsg, LocoState, PlantTruth, ReplyMsg};
 
 pub type StatePublisher = Publisher<ipc::Service, LocoState, ()>;
 pub type StateSubscriber = Subscriber<ipc::Service, LocoState, ()>;
+pub type TruthPublisher = Publisher<ipc::Service, PlantTruth, ()>;
+pub type TruthSubscriber = Subscriber<ipc::Service, PlantTruth, ()>;
 pub type CommandServer = Server<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
 pub type CommandClient = Client<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
 pub type PendingCommand = ActiveRequest<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
@@ -125,6 +128,55 @@ pub fn state_subscriber(
         .buffer_size(buffer.clamp(1, STATE_BUFFER))
         .create()
         .map_err(iox("state subscriber"))
+}
+
+fn truth_name(instance: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(&format!("himha/{instance}/truth")).map_err(iox("service name"))
+}
+
+/// The plant's ground truth, published from the plant thread; it never waits for a reader.
+pub fn truth_publisher(
+    node: &Node<ipc::Service>,
+    instance: &str,
+) -> Result<TruthPublisher, IpcError> {
+    let svc = node
+        .service_builder(&truth_name(instance)?)
+        .publish_subscribe::<PlantTruth>()
+        .history_size(STATE_HISTORY)
+        .subscriber_max_buffer_size(STATE_BUFFER)
+        .subscriber_max_borrowed_samples(4)
+        .enable_safe_overflow(true)
+        .max_publishers(1)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .open_or_create()
+        .map_err(iox("truth service"))?;
+    svc.publisher_builder()
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .max_loaned_samples(2)
+        .create()
+        .map_err(iox("truth publisher"))
+}
+
+/// A subscriber to a plant's ground truth; `Ok(None)` while no plant publishes one.
+pub fn truth_subscriber(
+    node: &Node<ipc::Service>,
+    instance: &str,
+    buffer: usize,
+) -> Result<Option<TruthSubscriber>, IpcError> {
+    let svc = match node
+        .service_builder(&truth_name(instance)?)
+        .publish_subscribe::<PlantTruth>()
+        .open()
+    {
+        Ok(svc) => svc,
+        Err(PublishSubscribeOpenError::DoesNotExist) => return Ok(None),
+        Err(e) => return Err(iox("open truth service")(e)),
+    };
+    svc.subscriber_builder()
+        .buffer_size(buffer.clamp(1, STATE_BUFFER))
+        .create()
+        .map(Some)
+        .map_err(iox("truth subscriber"))
 }
 
 /// The serving side of the command service.

@@ -215,3 +215,33 @@ impl ReplyMsg {
         std::str::from_utf8(&self.text[..n]).unwrap_or("<reply text is not UTF-8>")
     }
 }
+
+/// The plant's ground truth (MuJoCo plant), on `himha/<instance>/truth` at
+/// `plant.truth_rate_hz`. Positions and velocities are the trunk origin's.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("himha::PlantTruth_v1")]
+pub struct PlantTruth {
+    pub seq: u64,
+    /// Wall-clock time the sample was taken, ns since the Unix epoch (the recorder's clock).
+    pub utc_ns: u64,
+    /// Simulated time, ns.
+    pub sim_time_ns: u64,
+    pub pos_m: [f64; 3],
+    pub quat_wxyz: [f32; 4],
+    pub vel_world_mps: [f32; 3],
+    /// The trunk's velocity in its own frame: what the policy's estimate is compared with.
+    pub vel_body_mps: [f32; 3],
+    pub ang_vel_body_radps: [f32; 3],
+    pub rpy_rad: [f32; 3],
+    pub tilt_rad: f32,
+    /// Trunk origin above the terrain under it, m.
+    pub height_m: f32,
+    pub q_rad: [f32; 12],
+    /// Normal force on each foot (FR, FL, RR, RL), N.
+    pub foot_force_n: [f32; 4],
+    /// 1 where the foot touches the ground.
+    pub foot_contact: [u8; 4],
+    /// Falls so far (the trunk's up axis more than 1 rad from vertical).
+    pub falls: u32,
+}

@@ -7,10 +7,9 @@
 use nalgebra::{Rotation3, Vector3};
 
 use crate::config::PlantConfig;
+use crate::plant::Plant;
 use crate::robot::joints::is_right_leg_sdk;
-use crate::robot::wire::{
-    Imu, LowCmd, LowState, MODE_SERVO, MotorState, NUM_JOINTS, POS_STOP_F, VEL_STOP_F,
-};
+use crate::robot::wire::{Imu, LowCmd, LowState, MotorState, NUM_JOINTS};
 
 const GRAVITY_MPS2: f64 = 9.81;
 const THIGH_LENGTH_M: f64 = 0.25;
@@ -145,22 +144,9 @@ impl StandPlant {
         Rotation3::from_euler_angles(self.tilt_roll_rad, self.tilt_pitch_rad, 0.0)
     }
 
-    /// The motor law of one joint: `tau_ff + Kp (q_des - q) + Kd (dq_des - dq)`, where the
-    /// stop sentinels switch the position or velocity term off, clamped to the motor's limit.
     fn motor_torque(&self, i: usize) -> f64 {
-        let m = &self.cmd.motors[i];
-        if m.mode != MODE_SERVO {
-            return 0.0;
-        }
-        let mut tau = m.tau_nm as f64;
-        if m.q_rad != POS_STOP_F {
-            tau += m.kp as f64 * (m.q_rad as f64 - self.q_rad[i]);
-        }
-        if m.dq_radps != VEL_STOP_F {
-            tau += m.kd as f64 * (m.dq_radps as f64 - self.dq_radps[i]);
-        }
-        let lim = MOTOR_TORQUE_LIMIT_NM[i % 3];
-        tau.clamp(-lim, lim)
+        let (q, dq) = (self.q_rad[i], self.dq_radps[i]);
+        super::motor_torque(&self.cmd.motors[i], q, dq, MOTOR_TORQUE_LIMIT_NM[i % 3])
     }
 
     /// Gravity torques on the three joints of leg `leg` (SDK leg order), body frame.
@@ -268,6 +254,60 @@ impl StandPlant {
             };
         }
         st
+    }
+}
+
+/// The stand behind the UDP server: one substep per `physics_rate_hz`.
+pub struct StandPlantAt {
+    pub plant: StandPlant,
+    pub dt_s: f64,
+}
+
+impl Plant for StandPlantAt {
+    fn apply(&mut self, cmd: &LowCmd) {
+        self.plant.apply(cmd);
+    }
+
+    fn step(&mut self) {
+        self.plant.step(self.dt_s);
+    }
+
+    fn dt_s(&self) -> f64 {
+        self.dt_s
+    }
+
+    fn time_s(&self) -> f64 {
+        self.plant.time_s()
+    }
+
+    fn state(&mut self, tick: u32) -> LowState {
+        self.plant.state(tick)
+    }
+
+    fn joints(&self) -> ([f64; NUM_JOINTS], [f64; NUM_JOINTS], [f64; NUM_JOINTS]) {
+        (
+            self.plant.q_rad(),
+            self.plant.dq_radps(),
+            self.plant.tau_motor_nm(),
+        )
+    }
+
+    fn set_tilt_deg(&mut self, roll_deg: f64, pitch_deg: f64) -> Result<(), &'static str> {
+        self.plant.set_tilt_deg(roll_deg, pitch_deg);
+        Ok(())
+    }
+
+    fn hold_joint(&mut self, i: usize, q_rad: Option<f64>) -> Result<(), &'static str> {
+        self.plant.hold_joint(i, q_rad);
+        Ok(())
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "stub plant (an Aliengo on a test stand, roll {:.1}°, pitch {:.1}°)",
+            self.plant.tilt_roll_rad.to_degrees(),
+            self.plant.tilt_pitch_rad.to_degrees()
+        )
     }
 }
 

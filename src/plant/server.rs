@@ -1,7 +1,10 @@
-//! The robot's side of the UDP protocol around a [`StandPlant`]: answers each valid command
-//! with a state frame, like the Aliengo, and injects the configured faults into the replies.
-//! Runs on its own thread; tests steer it (tilt, held joints, remote buttons, faults) through
-//! [`PlantHandle`].
+//! The robot's side of the UDP protocol around any [`Plant`]: answers each valid command with a
+//! state frame, like the Aliengo, hands the command to the motors after the configured latency,
+//! and injects the configured faults into the replies. Runs on its own thread, keeping the
+//! physics in step with the wall clock; tests steer it (tilt, held joints, remote buttons,
+//! faults) through [`PlantHandle`]. A plant with a ground truth publishes it on
+//! `himha/<instance>/truth` from this thread (iceoryx2 never waits for a reader) and keeps its
+//! statistics for the run summary.
 
 use std::collections::VecDeque;
 use std::io;
@@ -12,7 +15,10 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crate::config::{FaultConfig, PlantConfig};
-use crate::plant::model::{Rng, StandPlant};
+use crate::ipc::service::{self as ipcsvc, TruthPublisher};
+use crate::ipc::types::PlantTruth;
+use crate::plant::model::{Rng, StandPlant, StandPlantAt};
+use crate::plant::{GroundTruth, Plant, TruthStats};
 use crate::robot::wire::{
     LOWSTATE_LEN, LowCmd, LowState, MODE_SERVO, NUM_JOINTS, OLD_FIRMWARE_STATE_LEN, Remote,
 };
@@ -38,7 +44,21 @@ pub struct PlantStatus {
     pub nan_frames: u64,
     pub old_firmware_frames: u64,
     pub silenced: u64,
+    /// Commands still on their way to the motors (command latency).
+    pub commands_in_flight: usize,
     pub time_s: f64,
+    /// The newest ground truth, where the plant has one.
+    pub truth: Option<GroundTruth>,
+    /// Physics steps taken, and the wall time they took (ns).
+    pub physics_steps: u64,
+    pub physics_ns: u64,
+}
+
+/// How a plant thread runs besides its physics.
+#[derive(Debug, Clone, Default)]
+pub struct PlantOptions {
+    /// Publish the ground truth on `himha/<instance>/truth`.
+    pub truth_instance: Option<String>,
 }
 
 /// What a test may change while the plant runs.
@@ -54,18 +74,34 @@ struct Shared {
     stop: AtomicBool,
     control: Mutex<Control>,
     status: Mutex<PlantStatus>,
+    stats: Mutex<TruthStats>,
 }
 
-/// A running stub plant.
+/// A running plant.
 pub struct PlantHandle {
     addr: SocketAddr,
+    describe: String,
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
 }
 
 impl PlantHandle {
-    /// Binds `bind` and starts the plant thread.
+    /// Binds `bind` and starts the stub plant (the robot on its stand).
     pub fn spawn(cfg: &PlantConfig, bind: SocketAddr) -> io::Result<PlantHandle> {
+        let stand = StandPlantAt {
+            plant: StandPlant::new(cfg),
+            dt_s: 1.0 / cfg.physics_rate_hz,
+        };
+        PlantHandle::spawn_plant(stand, cfg, bind, PlantOptions::default())
+    }
+
+    /// Binds `bind` and starts the server thread around `plant`.
+    pub fn spawn_plant<P: Plant + 'static>(
+        plant: P,
+        cfg: &PlantConfig,
+        bind: SocketAddr,
+        opts: PlantOptions,
+    ) -> io::Result<PlantHandle> {
         let socket = UdpSocket::bind(bind)?;
         socket.set_read_timeout(Some(Duration::from_micros(500)))?;
         let addr = socket.local_addr()?;
@@ -73,16 +109,37 @@ impl PlantHandle {
             stop: AtomicBool::new(false),
             control: Mutex::new(Control::default()),
             status: Mutex::new(PlantStatus::default()),
+            stats: Mutex::new(TruthStats::default()),
         });
-        let mut runner = Runner::new(cfg, socket, Arc::clone(&shared));
+        let describe = plant.describe();
+        let mut runner = Runner::new(plant, cfg, socket, Arc::clone(&shared));
         let thread = std::thread::Builder::new()
             .name("himha-plant".into())
-            .spawn(move || runner.run())?;
+            .spawn(move || {
+                // iceoryx2 ports stay on the thread that made them.
+                let truth = opts.truth_instance.as_deref().and_then(|i| {
+                    TruthOut::new(i)
+                        .map_err(|e| tracing::warn!("plant: no ground truth on IPC: {e}"))
+                        .ok()
+                });
+                runner.run(truth.as_ref())
+            })?;
         Ok(PlantHandle {
             addr,
+            describe,
             shared,
             thread: Some(thread),
         })
+    }
+
+    /// What the plant is, for logs.
+    pub fn describe(&self) -> &str {
+        &self.describe
+    }
+
+    /// Statistics of the ground truth so far (empty for a plant without one).
+    pub fn truth_stats(&self) -> TruthStats {
+        self.shared.stats.lock().unwrap().clone()
     }
 
     /// Where the plant listens (the "robot address").
@@ -131,8 +188,25 @@ impl Drop for PlantHandle {
     }
 }
 
-struct Runner {
-    plant: StandPlant,
+/// The ground truth's iceoryx2 side.
+struct TruthOut {
+    _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    publisher: TruthPublisher,
+}
+
+impl TruthOut {
+    fn new(instance: &str) -> Result<TruthOut, ipcsvc::IpcError> {
+        let node = ipcsvc::node(instance, &format!("himha_plant_{}", std::process::id()))?;
+        let publisher = ipcsvc::truth_publisher(&node, instance)?;
+        Ok(TruthOut {
+            _node: node,
+            publisher,
+        })
+    }
+}
+
+struct Runner<P: Plant> {
+    plant: P,
     socket: UdpSocket,
     shared: Arc<Shared>,
     faults: FaultConfig,
@@ -146,19 +220,25 @@ struct Runner {
     replies_since_burst: u32,
     burst_left: u32,
     pending: VecDeque<(Instant, Vec<u8>, SocketAddr)>,
+    /// Commands on their way to the motors, with the (wall-clock) time they arrive there.
+    in_flight: VecDeque<(Instant, LowCmd)>,
+    command_latency: Duration,
+    truth_period_s: f64,
+    next_truth_s: f64,
+    truth_seq: u64,
     status: PlantStatus,
 }
 
-impl Runner {
-    fn new(cfg: &PlantConfig, socket: UdpSocket, shared: Arc<Shared>) -> Runner {
+impl<P: Plant> Runner<P> {
+    fn new(plant: P, cfg: &PlantConfig, socket: UdpSocket, shared: Arc<Shared>) -> Runner<P> {
         let now = Instant::now();
         Runner {
-            plant: StandPlant::new(cfg),
+            plant,
             socket,
             shared,
             faults: cfg.faults.clone(),
             remote: Remote::default(),
-            dt_s: 1.0 / cfg.physics_rate_hz,
+            dt_s: 0.0,
             rng: Rng::new(cfg.seed.wrapping_add(17)),
             start: now,
             sim_until: now,
@@ -167,18 +247,24 @@ impl Runner {
             replies_since_burst: 0,
             burst_left: 0,
             pending: VecDeque::new(),
+            in_flight: VecDeque::new(),
+            command_latency: Duration::from_secs_f64(cfg.command_latency_ms / 1000.0),
+            truth_period_s: 1.0 / cfg.truth_rate_hz,
+            next_truth_s: 0.0,
+            truth_seq: 0,
             status: PlantStatus::default(),
         }
     }
 
-    fn run(&mut self) {
+    fn run(&mut self, truth: Option<&TruthOut>) {
+        self.dt_s = self.plant.dt_s();
         let mut buf = [0u8; 2048];
         let mut last_publish = Instant::now();
         while !self.shared.stop.load(Ordering::Relaxed) {
             let received = self.socket.recv_from(&mut buf);
             let now = Instant::now();
             self.take_control();
-            self.advance_to(now);
+            self.advance_to(now, truth);
             if let Ok((n, from)) = received {
                 self.on_datagram(&buf[..n], from, now);
             }
@@ -193,11 +279,15 @@ impl Runner {
 
     fn take_control(&mut self) {
         let mut c = self.shared.control.lock().unwrap();
-        if let Some((r, p)) = c.tilt_deg.take() {
-            self.plant.set_tilt_deg(r, p);
+        if let Some((r, p)) = c.tilt_deg.take()
+            && let Err(e) = self.plant.set_tilt_deg(r, p)
+        {
+            tracing::warn!("plant: {e}");
         }
         for (i, q) in c.hold.drain(..) {
-            self.plant.hold_joint(i, q);
+            if let Err(e) = self.plant.hold_joint(i, q) {
+                tracing::warn!("plant: {e}");
+            }
         }
         if let Some(f) = c.faults.take() {
             self.faults = f;
@@ -205,14 +295,72 @@ impl Runner {
         self.remote = c.remote;
     }
 
-    fn advance_to(&mut self, now: Instant) {
+    fn advance_to(&mut self, now: Instant, truth: Option<&TruthOut>) {
         let behind = now.duration_since(self.sim_until).as_secs_f64();
         if behind > MAX_CATCH_UP_S {
             self.sim_until = now - Duration::from_secs_f64(MAX_CATCH_UP_S);
         }
-        while self.sim_until + Duration::from_secs_f64(self.dt_s) <= now {
-            self.plant.step(self.dt_s);
-            self.sim_until += Duration::from_secs_f64(self.dt_s);
+        let dt = Duration::from_secs_f64(self.dt_s);
+        let started = Instant::now();
+        let mut steps = 0;
+        while self.sim_until + dt <= now {
+            // Commands reach the motors at their own time, between physics steps.
+            while let Some((due, _)) = self.in_flight.front() {
+                if *due > self.sim_until {
+                    break;
+                }
+                let (_, cmd) = self.in_flight.pop_front().unwrap();
+                self.plant.apply(&cmd);
+            }
+            self.plant.step();
+            steps += 1;
+            self.sim_until += dt;
+            if self.plant.time_s() >= self.next_truth_s {
+                self.next_truth_s = self.plant.time_s() + self.truth_period_s;
+                self.sample_truth(truth);
+            }
+        }
+        if steps > 0 {
+            self.status.physics_steps += steps;
+            self.status.physics_ns += started.elapsed().as_nanos() as u64;
+        }
+    }
+
+    fn sample_truth(&mut self, out: Option<&TruthOut>) {
+        let Some(t) = self.plant.truth() else {
+            return;
+        };
+        let falls = {
+            let mut stats = self.shared.stats.lock().unwrap();
+            stats.add(&t);
+            stats.falls()
+        };
+        self.status.truth = Some(t);
+        self.truth_seq += 1;
+        if let Some(out) = out {
+            let utc_ns = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos() as u64);
+            let f32s = |v: [f64; 3]| v.map(|x| x as f32);
+            let msg = PlantTruth {
+                seq: self.truth_seq,
+                utc_ns,
+                sim_time_ns: (t.time_s * 1e9) as u64,
+                pos_m: t.pos_m,
+                quat_wxyz: t.quat_wxyz.map(|x| x as f32),
+                vel_world_mps: f32s(t.vel_world_mps),
+                vel_body_mps: f32s(t.vel_body_mps),
+                ang_vel_body_radps: f32s(t.ang_vel_body_radps),
+                rpy_rad: f32s(t.rpy_rad),
+                tilt_rad: t.tilt_rad as f32,
+                height_m: t.height_m as f32,
+                q_rad: t.q_rad.map(|x| x as f32),
+                foot_force_n: t.foot_force_n.map(|x| x as f32),
+                foot_contact: t.contacts().map(u8::from),
+                falls,
+            };
+            // A full subscriber queue loses its oldest sample; the plant never waits.
+            let _ = out.publisher.send_copy(msg);
         }
     }
 
@@ -224,7 +372,11 @@ impl Runner {
                 return;
             }
         };
-        self.plant.apply(&cmd);
+        if self.command_latency.is_zero() {
+            self.plant.apply(&cmd);
+        } else {
+            self.in_flight.push_back((now + self.command_latency, cmd));
+        }
         self.status.commands += 1;
         if cmd.motors[..NUM_JOINTS]
             .iter()
@@ -311,10 +463,9 @@ impl Runner {
     }
 
     fn publish(&mut self) {
-        self.status.q_rad = self.plant.q_rad();
-        self.status.dq_radps = self.plant.dq_radps();
-        self.status.tau_nm = self.plant.tau_motor_nm();
+        (self.status.q_rad, self.status.dq_radps, self.status.tau_nm) = self.plant.joints();
         self.status.time_s = self.plant.time_s();
+        self.status.commands_in_flight = self.in_flight.len();
         *self.shared.status.lock().unwrap() = self.status.clone();
     }
 }

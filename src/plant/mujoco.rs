@@ -1,0 +1,434 @@
+//! The whole Aliengo in MuJoCo (`assets/aliengo/aliengo.xml`, the model the trainer uses too) on a
+//! [`Scene`]. Every physics step closes the motor drivers' PD law on the last command and feeds
+//! the torque to the model's torque motors; the IMU block comes from the model's sensors, the
+//! foot forces from its touch sensors.
+//!
+//! The robot starts as on the real robot: lying on the ground with the motors off. The plant
+//! drops it from the model's `lying` keyframe and lets it settle with zero torque before the
+//! clock starts.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase};
+
+use crate::config::PlantConfig;
+use crate::plant::model::Rng;
+use crate::plant::{GroundTruth, Plant, Scene, motor_torque, rpy_of_quat};
+use crate::robot::wire::{Imu, LowCmd, LowState, MotorState, NUM_JOINTS};
+
+/// `mj_version()` of the MuJoCo mujoco-rs 7.0.0 binds.
+const MUJOCO_VERSION: i32 = 3_017_000;
+/// Trunk origin above the ground in the `lying` keyframe, m.
+const LYING_HEIGHT_M: f64 = 0.16;
+
+/// A MuJoCo plant that could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum MujocoError {
+    #[error("{path}: cannot read the model: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Model { path: PathBuf, message: String },
+    #[error("{path}: the model has no {kind} named {name:?}")]
+    Missing {
+        path: PathBuf,
+        kind: &'static str,
+        name: String,
+    },
+    #[error("libmujoco is version {found}, himha is built for MuJoCo 3.17.0")]
+    Version { found: i32 },
+}
+
+/// Where the sensors' values sit in `sensordata`.
+#[derive(Debug, Clone, Copy)]
+struct SensorAt {
+    quat: usize,
+    gyro: usize,
+    acc: usize,
+    touch: [usize; 4],
+}
+
+pub struct MujocoPlant {
+    data: MjData<Arc<MjModel>>,
+    scene: Scene,
+    cmd: LowCmd,
+    tau_nm: [f64; NUM_JOINTS],
+    torque_limit_nm: [f64; NUM_JOINTS],
+    sensors: SensorAt,
+    dt_s: f64,
+    /// Simulated time spent settling, not counted in [`Plant::time_s`].
+    settled_at_s: f64,
+    gyro_noise_radps: f64,
+    rng: Rng,
+}
+
+const LEGS: [&str; 4] = ["FR", "FL", "RR", "RL"];
+
+impl MujocoPlant {
+    /// Loads `model` (the MJCF file), adds the scene, sets the ground friction and lets the
+    /// robot settle on the ground.
+    pub fn new(cfg: &PlantConfig, model: &Path, scene: Scene) -> Result<MujocoPlant, MujocoError> {
+        // SAFETY: a pure query of the linked library's version.
+        let found = unsafe { mujoco_rs::mujoco_c::mj_version() };
+        if found != MUJOCO_VERSION {
+            return Err(MujocoError::Version { found });
+        }
+        let path = model.to_owned();
+        let text = std::fs::read_to_string(model).map_err(|source| MujocoError::Read {
+            path: path.clone(),
+            source,
+        })?;
+        let xml = scene.compose(&text).map_err(|message| MujocoError::Model {
+            path: path.clone(),
+            message: message.to_owned(),
+        })?;
+        let mut m = MjModel::from_xml_string(&xml).map_err(|e| MujocoError::Model {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        let id = |m: &MjModel, kind: MjtObjBase, what: &'static str, name: &str| {
+            m.name_to_id(kind, name)
+                .ok_or_else(|| MujocoError::Missing {
+                    path: path.clone(),
+                    kind: what,
+                    name: name.to_owned(),
+                })
+        };
+        let sensor = |m: &MjModel, name: &str| -> Result<usize, MujocoError> {
+            let i = id(m, MjtObjBase::mjOBJ_SENSOR, "sensor", name)?;
+            Ok(m.sensor_adr()[i] as usize)
+        };
+        let sensors = SensorAt {
+            quat: sensor(&m, "imu_quat")?,
+            gyro: sensor(&m, "imu_gyro")?,
+            acc: sensor(&m, "imu_acc")?,
+            touch: [
+                sensor(&m, "FR_touch")?,
+                sensor(&m, "FL_touch")?,
+                sensor(&m, "RR_touch")?,
+                sensor(&m, "RL_touch")?,
+            ],
+        };
+        // Joints and actuators in SDK order (the model's convention; checked, not assumed).
+        for (leg_i, leg) in LEGS.iter().enumerate() {
+            for (k, part) in ["hip", "thigh", "calf"].iter().enumerate() {
+                let i = leg_i * 3 + k;
+                let j = id(
+                    &m,
+                    MjtObjBase::mjOBJ_JOINT,
+                    "joint",
+                    &format!("{leg}_{part}_joint"),
+                )?;
+                let a = id(
+                    &m,
+                    MjtObjBase::mjOBJ_ACTUATOR,
+                    "actuator",
+                    &format!("{leg}_{part}"),
+                )?;
+                if m.jnt_qposadr()[j] as usize != 7 + i || a != i {
+                    return Err(MujocoError::Model {
+                        path: path.clone(),
+                        message: format!("joint {leg}_{part} is not SDK motor {i} in the model"),
+                    });
+                }
+            }
+        }
+        let lying = id(&m, MjtObjBase::mjOBJ_KEY, "keyframe", "lying")?;
+        id(&m, MjtObjBase::mjOBJ_BODY, "body", "trunk")?;
+        // The ground's friction is the one that counts in a foot contact (terrain priority 1).
+        let ground = cfg.mujoco.ground_friction;
+        let world_geoms: Vec<usize> = (0..m.geom_bodyid().len())
+            .filter(|&g| m.geom_bodyid()[g] == 0)
+            .collect();
+        for g in world_geoms {
+            m.geom_friction_mut()[g][0] = ground;
+        }
+        let torque_limit_nm: [f64; NUM_JOINTS] =
+            std::array::from_fn(|i| m.actuator_ctrlrange()[i][1]);
+        let dt_s = m.opt().timestep;
+        let mut data = MjData::new(Arc::new(m));
+        data.reset_keyframe(lying).map_err(|e| MujocoError::Model {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        // Onto the scene's ground: lift by the ground height, pitch with the ground.
+        let (ground_z, pitch) = scene.start();
+        {
+            let qpos = data.qpos_mut();
+            qpos[0] = LYING_HEIGHT_M * pitch.sin();
+            qpos[1] = 0.0;
+            qpos[2] = ground_z + LYING_HEIGHT_M * pitch.cos();
+            qpos[3] = (pitch / 2.0).cos();
+            qpos[4] = 0.0;
+            qpos[5] = (pitch / 2.0).sin();
+            qpos[6] = 0.0;
+        }
+        let mut cmd = LowCmd::default();
+        // A robot that has never been commanded does nothing: no gains, no torque.
+        for mc in cmd.motors.iter_mut() {
+            mc.mode = 0;
+        }
+        let mut plant = MujocoPlant {
+            data,
+            scene,
+            cmd,
+            tau_nm: [0.0; NUM_JOINTS],
+            torque_limit_nm,
+            sensors,
+            dt_s,
+            settled_at_s: 0.0,
+            gyro_noise_radps: cfg.gyro_noise_std_radps as f64,
+            rng: Rng::new(cfg.seed),
+        };
+        let settle_steps = (cfg.mujoco.settle_s / dt_s).round() as usize;
+        for _ in 0..settle_steps {
+            plant.step();
+        }
+        plant.settled_at_s = plant.data.ffi().time;
+        Ok(plant)
+    }
+
+    pub fn scene(&self) -> Scene {
+        self.scene
+    }
+
+    pub fn model(&self) -> &MjModel {
+        self.data.model()
+    }
+
+    fn q(&self, i: usize) -> f64 {
+        self.data.qpos()[7 + i]
+    }
+
+    fn dq(&self, i: usize) -> f64 {
+        self.data.qvel()[6 + i]
+    }
+
+    fn sensor3(&self, at: usize) -> [f64; 3] {
+        let s = self.data.sensordata();
+        [s[at], s[at + 1], s[at + 2]]
+    }
+}
+
+impl Plant for MujocoPlant {
+    fn apply(&mut self, cmd: &LowCmd) {
+        self.cmd = *cmd;
+    }
+
+    fn step(&mut self) {
+        for i in 0..NUM_JOINTS {
+            self.tau_nm[i] = motor_torque(
+                &self.cmd.motors[i],
+                self.q(i),
+                self.dq(i),
+                self.torque_limit_nm[i],
+            );
+        }
+        self.data.ctrl_mut()[..NUM_JOINTS].copy_from_slice(&self.tau_nm);
+        self.data.step();
+    }
+
+    fn dt_s(&self) -> f64 {
+        self.dt_s
+    }
+
+    fn time_s(&self) -> f64 {
+        self.data.ffi().time - self.settled_at_s
+    }
+
+    fn state(&mut self, tick: u32) -> LowState {
+        let s = self.sensors;
+        let d = self.data.sensordata();
+        let quat = [d[s.quat], d[s.quat + 1], d[s.quat + 2], d[s.quat + 3]];
+        let acc = self.sensor3(s.acc);
+        let noise = self.gyro_noise_radps;
+        let gyro = self.sensor3(s.gyro).map(|g| g + noise * self.rng.normal());
+        let rpy = rpy_of_quat(quat);
+        let mut st = LowState {
+            imu: Imu {
+                quaternion_wxyz: quat.map(|v| v as f32),
+                gyroscope_radps: gyro.map(|v| v as f32),
+                accelerometer_mps2: acc.map(|v| v as f32),
+                rpy_rad: rpy.map(|v| v as f32),
+                temperature_c: 35,
+            },
+            tick,
+            ..LowState::default()
+        };
+        for (k, at) in s.touch.iter().enumerate() {
+            // Normal force in N: a standing Aliengo carries about 60 N a foot, above the
+            // ~40 counts the robot's own contact reading means.
+            st.foot_force[k] = d[*at].round().clamp(0.0, i16::MAX as f64) as i16;
+        }
+        for i in 0..NUM_JOINTS {
+            let (q, dq) = (self.q(i) as f32, self.dq(i) as f32);
+            st.motors[i] = MotorState {
+                mode: self.cmd.motors[i].mode,
+                q_rad: q,
+                dq_radps: dq,
+                tau_est_nm: self.tau_nm[i] as f32,
+                q_raw_rad: q,
+                dq_raw_radps: dq,
+                temperature_c: 30,
+                ..MotorState::default()
+            };
+        }
+        st
+    }
+
+    fn joints(&self) -> ([f64; NUM_JOINTS], [f64; NUM_JOINTS], [f64; NUM_JOINTS]) {
+        (
+            std::array::from_fn(|i| self.q(i)),
+            std::array::from_fn(|i| self.dq(i)),
+            self.tau_nm,
+        )
+    }
+
+    fn truth(&self) -> Option<GroundTruth> {
+        let qpos = self.data.qpos();
+        let qvel = self.data.qvel();
+        let quat = [qpos[3], qpos[4], qpos[5], qpos[6]];
+        let rot = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            quat[0], quat[1], quat[2], quat[3],
+        ));
+        let v_world = nalgebra::Vector3::new(qvel[0], qvel[1], qvel[2]);
+        let v_body = rot.inverse() * v_world;
+        let up = rot * nalgebra::Vector3::z();
+        let d = self.data.sensordata();
+        Some(GroundTruth {
+            time_s: self.time_s(),
+            pos_m: [qpos[0], qpos[1], qpos[2]],
+            quat_wxyz: quat,
+            vel_world_mps: [qvel[0], qvel[1], qvel[2]],
+            vel_body_mps: [v_body.x, v_body.y, v_body.z],
+            // A free joint's angular velocity is in the body frame already.
+            ang_vel_body_radps: [qvel[3], qvel[4], qvel[5]],
+            rpy_rad: rpy_of_quat(quat),
+            tilt_rad: up.z.clamp(-1.0, 1.0).acos(),
+            height_m: qpos[2] - self.scene.ground_height_m(qpos[0]),
+            q_rad: std::array::from_fn(|i| qpos[7 + i]),
+            foot_force_n: self.sensors.touch.map(|at| d[at]),
+        })
+    }
+
+    fn describe(&self) -> String {
+        format!("MuJoCo plant (scene {})", self.scene)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::robot::wire::MotorCmd;
+
+    fn model_path() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/aliengo/aliengo.xml")
+    }
+
+    fn plant(scene: &str) -> MujocoPlant {
+        let cfg = PlantConfig {
+            gyro_noise_std_radps: 0.0,
+            ..PlantConfig::default()
+        };
+        MujocoPlant::new(&cfg, &model_path(), scene.parse().unwrap()).unwrap()
+    }
+
+    fn hold(p: &mut MujocoPlant, q: [f64; 3], kp: f32, kd: f32, seconds: f64) {
+        let mut cmd = LowCmd::default();
+        for i in 0..NUM_JOINTS {
+            cmd.motors[i] = MotorCmd {
+                q_rad: q[i % 3] as f32,
+                dq_radps: 0.0,
+                kp,
+                kd,
+                ..MotorCmd::SDK_DEFAULT
+            };
+        }
+        p.apply(&cmd);
+        for _ in 0..(seconds / p.dt_s()) as usize {
+            p.step();
+        }
+    }
+
+    #[test]
+    fn the_dropped_robot_lies_on_its_belly_with_the_clock_at_zero() {
+        let mut p = plant("flat");
+        let t = p.truth().unwrap();
+        assert!(p.time_s().abs() < 1e-9);
+        // Trunk box half height 0.056: resting on the floor.
+        assert!((0.045..0.075).contains(&t.height_m), "{t:?}");
+        assert!(t.tilt_rad < 0.05, "{t:?}");
+        let st = p.state(0);
+        assert!(st.motors[..12].iter().all(|m| m.tau_est_nm == 0.0));
+        // Folded legs: calves near their stop.
+        assert!(t.q_rad[2] < -2.5 && t.q_rad[2] > -2.8, "{:?}", t.q_rad);
+    }
+
+    #[test]
+    fn the_imu_reports_the_trunk_as_the_truth_sees_it() {
+        let mut p = plant("slope:15");
+        let t = p.truth().unwrap();
+        let st = p.state(0);
+        let pitch = st.imu.rpy_rad[1] as f64;
+        assert!(
+            (pitch - t.rpy_rad[1]).abs() < 0.2f64.to_radians(),
+            "{pitch} vs {t:?}"
+        );
+        // Lying on the incline, nose uphill: the trunk is pitched by the slope, nose up.
+        assert!(
+            (pitch + 15f64.to_radians()).abs() < 1f64.to_radians(),
+            "{pitch}"
+        );
+        let g: f64 = st
+            .imu
+            .accelerometer_mps2
+            .iter()
+            .map(|a| (*a as f64).powi(2))
+            .sum();
+        assert!(
+            (g.sqrt() - 9.81).abs() < 0.1,
+            "{:?}",
+            st.imu.accelerometer_mps2
+        );
+    }
+
+    #[test]
+    fn the_motor_law_holds_the_stand_pose_and_reports_the_torque_it_applies() {
+        let mut p = plant("flat");
+        hold(&mut p, [0.0, 0.8, -1.5], 80.0, 3.0, 3.0);
+        let t = p.truth().unwrap();
+        assert!((0.30..0.40).contains(&t.height_m), "{t:?}");
+        // The torque of a step is the law on the state the step starts from.
+        let (q, dq, _) = p.joints();
+        p.step();
+        let (_, _, tau) = p.joints();
+        let st = p.state(0);
+        for i in 0..NUM_JOINTS {
+            let law = 80.0 * ([0.0, 0.8, -1.5][i % 3] - q[i]) - 3.0 * dq[i];
+            assert!((tau[i] - law.clamp(-44.4, 44.4)).abs() < 1e-5, "joint {i}");
+            assert_eq!(st.motors[i].tau_est_nm, tau[i] as f32);
+        }
+        assert!(t.contacts().iter().all(|c| *c), "{:?}", t.foot_force_n);
+        assert!(st.foot_force.iter().all(|f| *f > 20), "{:?}", st.foot_force);
+    }
+
+    #[test]
+    fn a_missing_model_or_part_is_named() {
+        let cfg = PlantConfig::default();
+        let e = MujocoPlant::new(&cfg, Path::new("/nonexistent.xml"), Scene::Flat)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("/nonexistent.xml"), "{e}");
+        let dir = std::env::temp_dir().join(format!("himha-mj-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let bad = dir.join("bad.xml");
+        let text = std::fs::read_to_string(model_path()).unwrap();
+        std::fs::write(&bad, text.replace("name=\"imu_gyro\"", "name=\"gyro\"")).unwrap();
+        let e = MujocoPlant::new(&cfg, &bad, Scene::Flat).err().unwrap();
+        assert!(e.to_string().contains("imu_gyro"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,317 @@
+//! `himha run` against the MuJoCo plant over real UDP on 127.0.0.1, driven through the CLI:
+//! stand-up from lying, damping, sit-down, a fall with the random test network, the IMU on a
+//! slope. The plant runs in this process, so the tests read its ground truth directly.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::{Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use himha::config::PlantConfig;
+use himha::plant::{GroundTruth, MujocoPlant, PlantHandle, PlantOptions, Scene};
+use serde_json::Value;
+
+const BIN: &str = env!("CARGO_BIN_EXE_himha");
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+static N: AtomicU32 = AtomicU32::new(0);
+/// One service at a time: a 500 Hz loop plus a 1 kHz physics on a two-core machine.
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+struct Sim {
+    _turn: MutexGuard<'static, ()>,
+    plant: PlantHandle,
+    child: Option<Child>,
+    instance: String,
+    _dir: tempfile::TempDir,
+}
+
+fn start(scene: &str) -> Sim {
+    let turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let instance = format!(
+        "mj-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    );
+    let cfg = PlantConfig::default();
+    let model = root().join("assets/aliengo/aliengo.xml");
+    let mj = MujocoPlant::new(&cfg, &model, scene.parse::<Scene>().unwrap()).unwrap();
+    let plant = PlantHandle::spawn_plant(
+        mj,
+        &cfg,
+        "127.0.0.1:0".parse().unwrap(),
+        PlantOptions {
+            truth_instance: Some(instance.clone()),
+        },
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let toml = dir.path().join("test.toml");
+    std::fs::write(
+        &toml,
+        format!(
+            "[policy]\nmodel = {:?}\n[safety]\nsilence_timeout_ms = 400\n[link]\nenabled = false\n",
+            root().join("policies/himha_test.onnx")
+        ),
+    )
+    .unwrap();
+    let child = Command::new(BIN)
+        .args(["run", "--config"])
+        .arg(&toml)
+        .args([
+            "--robot",
+            &plant.addr().to_string(),
+            "--bind",
+            "127.0.0.1:0",
+        ])
+        .args(["--instance", &instance])
+        .env("HIMHA_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let s = Sim {
+        _turn: turn,
+        plant,
+        child: Some(child),
+        instance,
+        _dir: dir,
+    };
+    s.wait(
+        "the service to talk to the plant",
+        Duration::from_secs(20),
+        |s| s.status().is_some_and(|v| v["robot_ok"] == true),
+    );
+    s
+}
+
+impl Sim {
+    fn cli(&self, args: &[&str]) -> Output {
+        Command::new(BIN)
+            .args(args)
+            .args(["--instance", &self.instance])
+            .output()
+            .unwrap()
+    }
+
+    fn ok(&self, args: &[&str]) -> String {
+        let out = self.cli(args);
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(out.status.success(), "himha {args:?}: {text}");
+        text
+    }
+
+    fn status(&self) -> Option<Value> {
+        let out = self.cli(&["status", "--json"]);
+        out.status
+            .success()
+            .then(|| serde_json::from_slice(&out.stdout).unwrap())
+    }
+
+    fn must_status(&self) -> Value {
+        self.status().expect("status")
+    }
+
+    fn truth(&self) -> GroundTruth {
+        self.plant
+            .status()
+            .truth
+            .expect("the MuJoCo plant has a ground truth")
+    }
+
+    fn wait(&self, what: &str, timeout: Duration, mut cond: impl FnMut(&Sim) -> bool) {
+        let start = Instant::now();
+        while !cond(self) {
+            assert!(
+                start.elapsed() < timeout,
+                "timed out waiting for {what}; status {:?}; truth {:?}",
+                self.status(),
+                self.plant.status().truth
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn stand(&self) {
+        assert!(self.ok(&["stand"]).contains("stand: mode StandUp"));
+        self.wait("the stand-up ramp", Duration::from_secs(10), |s| {
+            s.must_status()["ramp_done"] == true
+        });
+    }
+
+    /// Ground-truth samples every few ms for `d`.
+    fn watch(&self, d: Duration) -> Vec<GroundTruth> {
+        let start = Instant::now();
+        let mut out = Vec::new();
+        while start.elapsed() < d {
+            out.push(self.truth());
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        out
+    }
+}
+
+impl Drop for Sim {
+    fn drop(&mut self) {
+        // SIGTERM first, so the service ends in damping and releases its shared memory.
+        if let Some(mut c) = self.child.take() {
+            // SAFETY: plain kill(2) on our own child.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+            let deadline = Instant::now() + Duration::from_secs(3);
+            while c.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn is_damping(c: &himha::robot::wire::LowCmd) -> bool {
+    c.motors[..12]
+        .iter()
+        .all(|m| m.kp == 0.0 && m.kd > 0.0 && m.tau_nm == 0.0)
+}
+
+fn max_by(v: &[GroundTruth], f: impl Fn(&GroundTruth) -> f64) -> f64 {
+    v.iter().map(f).fold(f64::MIN, f64::max)
+}
+
+#[test]
+fn stand_up_from_lying_damping_sinks_without_a_jump_and_sit_lays_it_down() {
+    let s = start("flat");
+    let lying = s.truth();
+    assert!((0.04..0.08).contains(&lying.height_m), "lying {lying:?}");
+    assert_eq!(s.must_status()["mode"], "Passive");
+
+    // Stand-up (Kp 80 / Kd 3): the trunk rises to a stiff stand, level, without a trip.
+    s.stand();
+    let standing = s.watch(Duration::from_millis(1000));
+    let h = standing.last().unwrap().height_m;
+    println!("standing: base height {h:.3} m");
+    assert!((0.32..0.39).contains(&h), "standing height {h}");
+    let spread =
+        max_by(&standing, |t| t.height_m) - standing.iter().map(|t| t.height_m).fold(1.0, f64::min);
+    assert!(spread < 0.02, "still moving: {spread} m");
+    assert!(standing.iter().all(|t| t.tilt_rad < 5f64.to_radians()));
+    let v = s.must_status();
+    assert_eq!(v["mode"], "StandUp");
+    assert_eq!(v["trips"], 0, "{v}");
+
+    // Damping: the legs give way; the trunk sinks and never rises.
+    s.ok(&["damp"]);
+    let sinking = s.watch(Duration::from_millis(2000));
+    let top = max_by(&sinking, |t| t.pos_m[2]);
+    let end = sinking.last().unwrap().height_m;
+    println!("damping: from {h:.3} m, highest {top:.3} m, down to {end:.3} m");
+    assert!(top < h + 0.01, "jumped to {top} from {h}");
+    assert!(end < 0.2, "still up at {end}");
+    assert!(
+        max_by(&sinking, |t| -t.vel_world_mps[2]) < 1.5,
+        "a drop, not a sink"
+    );
+
+    // Sit: stand again, then the sit-down ramp lays it down and damps, without a trip.
+    s.ok(&["clear"]);
+    s.stand();
+    let before = s.must_status()["trips"].as_u64().unwrap();
+    assert!(s.ok(&["sit"]).contains("sit: mode SitDown"));
+    s.wait(
+        "the sit-down to end in Damping",
+        Duration::from_secs(6),
+        |s| s.must_status()["mode"] == "Damping",
+    );
+    let sat = s.watch(Duration::from_millis(1000));
+    let end = sat.last().unwrap();
+    println!("sitting: base height {:.3} m", end.height_m);
+    assert!(end.height_m < 0.15, "{end:?}");
+    assert!(end.tilt_rad < 0.2);
+    let v = s.must_status();
+    assert_eq!(v["trips"].as_u64().unwrap(), before, "{v}");
+    assert!(v["trip"].is_null(), "{v}");
+}
+
+#[test]
+fn walking_the_random_network_downhill_falls_and_the_imu_trips_it() {
+    // On flat ground the random network only crouches; down a 10° incline it rolls the
+    // robot over within about a second.
+    let s = start("slope:-10");
+    s.stand();
+    assert_eq!(s.must_status()["trips"], 0);
+    s.ok(&["walk", "--vx", "0.5", "--for", "10"]);
+    let walk_at = Instant::now();
+    let mut first_over: Option<(Instant, GroundTruth)> = None;
+    let mut damped_at = None;
+    while walk_at.elapsed() < Duration::from_secs(10) {
+        let p = s.plant.status();
+        let t = p.truth.unwrap();
+        let over = t.rpy_rad[0].abs() > 0.8 || t.rpy_rad[1].abs() > 0.8;
+        if over && first_over.is_none() {
+            first_over = Some((Instant::now(), t));
+        }
+        if p.last_cmd.is_some_and(|c| is_damping(&c)) {
+            damped_at = Some(Instant::now());
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let damped_at = damped_at.expect("no damping within 10 s of walking");
+    s.wait("the trip to show", Duration::from_secs(2), |s| {
+        s.must_status()["trip"] == "fall"
+    });
+    let after = s.watch(Duration::from_millis(1500));
+    let tilt = max_by(&after, |t| t.tilt_rad);
+    println!(
+        "fall: damping {:.2} s after walk, true tilt crossed 0.8 rad {:?} before the damping frame, max tilt {:.2} rad",
+        (damped_at - walk_at).as_secs_f64(),
+        first_over.map(|(at, _)| damped_at.saturating_duration_since(at)),
+        tilt
+    );
+    // A real fall: the trunk went over, beyond what the supervisor allows.
+    assert!(tilt > 0.8 || first_over.is_some(), "max tilt {tilt}");
+    if let Some((at, _)) = first_over {
+        assert!(damped_at.saturating_duration_since(at) < Duration::from_millis(300));
+    }
+    let v = s.must_status();
+    assert_eq!(v["mode"], "Damping");
+    assert!(is_damping(&s.plant.status().last_cmd.unwrap()));
+}
+
+#[test]
+fn on_a_15_degree_slope_the_imu_reads_the_slope_and_the_trunk() {
+    let s = start("slope:15");
+    let slope = -15f64.to_radians();
+    // Lying on it, motors off: the trunk rests on the incline.
+    let v = s.must_status();
+    let pitch = v["rpy_rad"][1].as_f64().unwrap();
+    println!("lying on slope:15: IMU pitch {:.2}°", pitch.to_degrees());
+    assert!(
+        (pitch - slope).abs() < 1f64.to_radians(),
+        "IMU pitch {pitch}"
+    );
+    // Standing at the stand gains (Kp 80): the rear legs carry about 2.5 times the front
+    // legs' load and sag, so the trunk pitches up beyond the slope; the IMU reads what the
+    // trunk does.
+    s.stand();
+    std::thread::sleep(Duration::from_millis(1000));
+    let v = s.must_status();
+    let t = s.truth();
+    let pitch = v["rpy_rad"][1].as_f64().unwrap();
+    println!(
+        "standing on slope:15: IMU pitch {:.2}°, true pitch {:.2}°, base height {:.3} m",
+        pitch.to_degrees(),
+        t.rpy_rad[1].to_degrees(),
+        t.height_m
+    );
+    assert!((pitch - t.rpy_rad[1]).abs() < 0.5f64.to_radians());
+    assert!(
+        pitch < slope + 1f64.to_radians(),
+        "nose up at least the slope: {pitch}"
+    );
+    assert!(pitch > -0.8, "no trip expected: {pitch}");
+    assert_eq!(v["trips"], 0, "{v}");
+}
