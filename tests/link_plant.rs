@@ -1,11 +1,12 @@
-//! The robot link against the stub leg plant over real UDP on 127.0.0.1: motor-side position
-//! control converges, and every injected fault is counted while the last good state is kept.
+//! The robot link against the plants over real UDP on 127.0.0.1: motor-side position control
+//! converges, and every injected fault is counted while the last good state is kept, on the
+//! stub and on the MuJoCo plant alike (one server), and a command latency holds commands back.
 
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use himha::config::{FaultConfig, PlantConfig};
-use himha::plant::PlantHandle;
+use himha::plant::{MujocoPlant, PlantHandle, PlantOptions, Scene};
 use himha::robot::udp::RobotLink;
 use himha::robot::wire::{LOWCMD_LEN, LowCmd, MotorCmd};
 
@@ -15,8 +16,26 @@ fn loopback() -> SocketAddr {
     "127.0.0.1:0".parse().unwrap()
 }
 
+#[derive(Clone, Copy, Debug)]
+enum Physics {
+    Stub,
+    Mujoco,
+}
+
 fn setup() -> (PlantHandle, RobotLink) {
-    let plant = PlantHandle::spawn(&PlantConfig::default(), loopback()).unwrap();
+    setup_with(Physics::Stub, &PlantConfig::default())
+}
+
+fn setup_with(physics: Physics, cfg: &PlantConfig) -> (PlantHandle, RobotLink) {
+    let plant = match physics {
+        Physics::Stub => PlantHandle::spawn(cfg, loopback()).unwrap(),
+        Physics::Mujoco => {
+            let model =
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/aliengo/aliengo.xml");
+            let mj = MujocoPlant::new(cfg, &model, Scene::Flat).unwrap();
+            PlantHandle::spawn_plant(mj, cfg, loopback(), PlantOptions::default()).unwrap()
+        }
+    };
     let link = RobotLink::open(loopback(), plant.addr()).unwrap();
     (plant, link)
 }
@@ -71,7 +90,11 @@ fn motor_side_gains_bring_the_joints_to_the_commanded_pose() {
 
 /// Runs 200 good exchanges, then `faults` for 200 more, and returns the link.
 fn with_fault(faults: FaultConfig) -> (RobotLink, u32, PlantHandle) {
-    let (plant, mut link) = setup();
+    with_fault_on(Physics::Stub, faults)
+}
+
+fn with_fault_on(physics: Physics, faults: FaultConfig) -> (RobotLink, u32, PlantHandle) {
+    let (plant, mut link) = setup_with(physics, &PlantConfig::default());
     let frame = hold_pose_frame();
     exchange(&mut link, &frame, 200);
     let good_tick = link.latest().unwrap().tick;
@@ -193,4 +216,113 @@ fn garbage_from_the_robot_address_never_panics_the_link() {
         "771 bytes of 0xFF: right length and level, wrong CRC"
     );
     assert!(link.latest().is_none());
+}
+
+#[test]
+fn the_mujoco_plant_goes_through_the_same_fault_injection() {
+    let p = Physics::Mujoco;
+    let (link, good, _p) = with_fault_on(p, every_reply(|f| f.corrupt_crc_probability = 1.0));
+    assert!(link.stats().bad_crc >= 150, "{:?}", link.stats());
+    assert!(link.latest().unwrap().tick < good + 50);
+    let (link, _, _p) = with_fault_on(p, every_reply(|f| f.truncate_probability = 1.0));
+    assert!(link.stats().wrong_length >= 150, "{:?}", link.stats());
+    let (link, _, _p) = with_fault_on(p, every_reply(|f| f.nan_probability = 1.0));
+    assert!(link.stats().non_finite >= 150, "{:?}", link.stats());
+    assert!(link.latest().unwrap().is_finite());
+    let (link, _, _p) = with_fault_on(p, every_reply(|f| f.old_firmware_probability = 1.0));
+    assert!(link.stats().old_firmware >= 150, "{:?}", link.stats());
+    let (link, _, plant) = with_fault_on(
+        p,
+        every_reply(|f| {
+            f.loss_probability = 0.3;
+            f.burst_every = 20;
+            f.burst_length = 5;
+        }),
+    );
+    assert!(plant.status().dropped >= 60, "{:?}", plant.status().dropped);
+    assert_eq!(link.stats().rejected(), 0);
+    let (link, _, plant) = with_fault_on(
+        p,
+        every_reply(|f| {
+            f.silent_after_ms = Some(0.0);
+            f.silent_for_ms = 1e9;
+        }),
+    );
+    assert!(plant.status().silenced >= 150);
+    assert!(link.stats().accepted < 250, "{:?}", link.stats());
+    let (plant, mut link) = setup_with(p, &PlantConfig::default());
+    plant.set_faults(every_reply(|f| f.extra_delay_ms = 30.0));
+    link.send(&hold_pose_frame()).unwrap();
+    let sent = Instant::now();
+    while !link.poll() {
+        assert!(sent.elapsed() < Duration::from_secs(2), "no reply at all");
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    assert!(
+        sent.elapsed() >= Duration::from_millis(28),
+        "{:?}",
+        sent.elapsed()
+    );
+}
+
+/// A pure-torque command on FR_thigh (the rest damped), as the SDK spells it.
+fn torque_frame(tau_nm: f32) -> [u8; LOWCMD_LEN] {
+    let mut cmd = LowCmd::default();
+    for i in 0..12 {
+        cmd.motors[i] = MotorCmd::damping(3.0);
+    }
+    cmd.motors[1] = MotorCmd {
+        tau_nm,
+        kp: 0.0,
+        kd: 0.0,
+        ..MotorCmd::SDK_DEFAULT
+    };
+    let mut frame = [0u8; LOWCMD_LEN];
+    cmd.encode(&mut frame).unwrap();
+    frame
+}
+
+/// Time from sending a torque command until a state frame reports it as applied.
+fn time_to_torque(link: &mut RobotLink) -> Duration {
+    exchange(link, &torque_frame(0.0), 50);
+    let frame = torque_frame(4.0);
+    let start = Instant::now();
+    loop {
+        link.send(&frame).unwrap();
+        std::thread::sleep(Duration::from_millis(1));
+        link.poll();
+        if link
+            .latest()
+            .is_some_and(|s| (s.motors[1].tau_est_nm - 4.0).abs() < 0.01)
+        {
+            return start.elapsed();
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(2),
+            "torque never applied"
+        );
+    }
+}
+
+#[test]
+fn a_command_latency_holds_commands_back_on_both_plants() {
+    for physics in [Physics::Stub, Physics::Mujoco] {
+        let (_p, mut link) = setup_with(physics, &PlantConfig::default());
+        let prompt = time_to_torque(&mut link);
+        let cfg = PlantConfig {
+            command_latency_ms: 40.0,
+            ..PlantConfig::default()
+        };
+        let (_p, mut link) = setup_with(physics, &cfg);
+        let late = time_to_torque(&mut link);
+        println!(
+            "{physics:?}: torque applied after {prompt:?} without latency, {late:?} with 40 ms"
+        );
+        assert!(
+            prompt < Duration::from_millis(30),
+            "{physics:?}: {prompt:?}"
+        );
+        assert!(late >= Duration::from_millis(39), "{physics:?}: {late:?}");
+        assert!(late < Duration::from_millis(400), "{physics:?}: {late:?}");
+    }
 }
