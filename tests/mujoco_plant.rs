@@ -315,3 +315,118 @@ fn on_a_15_degree_slope_the_imu_reads_the_slope_and_the_trunk() {
     assert!(pitch > -0.8, "no trip expected: {pitch}");
     assert_eq!(v["trips"], 0, "{v}");
 }
+
+#[test]
+fn a_recorded_mujoco_sim_plots_the_estimate_against_the_truth_and_summarises_the_run() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let instance = format!("mjsim-{}", std::process::id());
+    let summary = dir.path().join("summary.json");
+    let rec_dir = dir.path().join("rec");
+    let recorder = Command::new(BIN)
+        .args(["record", "--instance", &instance, "--out"])
+        .arg(&rec_dir)
+        .args(["--wait", "30", "--idle-exit", "2"])
+        .env("HIMHA_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let sim = Command::new(BIN)
+        .args(["sim", "--plant", "mujoco", "--scene", "flat", "--no-link"])
+        .args([
+            "--instance",
+            &instance,
+            "--duration",
+            "14",
+            "--summary-json",
+        ])
+        .arg(&summary)
+        .env("HIMHA_LOG", "warn")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&sim.stdout);
+    assert!(
+        sim.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&sim.stderr)
+    );
+    assert!(text.contains("MuJoCo plant (scene flat)"), "{text}");
+    assert!(text.contains("velocity estimate vs truth"), "{text}");
+    let rec = recorder.wait_with_output().unwrap();
+    assert!(
+        rec.status.success(),
+        "{}",
+        String::from_utf8_lossy(&rec.stderr)
+    );
+
+    // The summary: loop and link figures, modes with their times, trips, the ground truth.
+    let v: Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    assert_eq!(v["plant"]["physics"], "mujoco");
+    assert!(v["loop"]["ticks"].as_u64().unwrap() > 5000, "{}", v["loop"]);
+    assert!(v["robot_link"]["accepted"].as_u64().unwrap() > 5000);
+    let modes: Vec<&str> = v["modes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["mode"].as_str().unwrap())
+        .collect();
+    for m in [
+        "Passive",
+        "StandUp",
+        "Locomotion",
+        "Docking",
+        "SitDown",
+        "Damping",
+    ] {
+        assert!(modes.contains(&m), "{m} missing from {modes:?}");
+    }
+    assert!(
+        v["modes"][1]["for_s"].as_f64().unwrap() > 1.0,
+        "{}",
+        v["modes"]
+    );
+    let gt = &v["ground_truth"];
+    assert_eq!(gt["scene"], "flat");
+    let h = &gt["base_height_m"];
+    assert!(
+        h["max"].as_f64().unwrap() > 0.3 && h["min"].as_f64().unwrap() < 0.08,
+        "{h}"
+    );
+    assert!(gt["distance_travelled_m"].as_f64().unwrap() >= 0.0);
+    assert!(gt["falls"].is_u64());
+    let e = &v["velocity_estimate_error"];
+    assert!(e["pairs"].as_u64().unwrap() > 50, "{e}");
+    let rms = e["rms_xy_mps"].as_f64().unwrap();
+    assert!(rms.is_finite() && rms > 0.0 && rms < 2.0, "{e}");
+    println!("summary: velocity estimate RMS {e}");
+
+    // The recording holds the truth; the plot draws it and prints the error.
+    let files = himha::record::recordings_in(&rec_dir).unwrap();
+    assert_eq!(files.len(), 1, "{files:?}");
+    let mut truths = 0;
+    himha::record::read_messages(&files[0], |m| {
+        if m.channel.topic == himha::record::recorder::TOPIC_TRUTH {
+            truths += 1;
+        }
+    })
+    .unwrap();
+    assert!(truths > 1000, "{truths} truth messages");
+    let out = dir.path().join("fig");
+    let plot = Command::new(BIN)
+        .arg("plot")
+        .arg(&files[0])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&plot.stdout);
+    assert!(
+        plot.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&plot.stderr)
+    );
+    assert!(text.contains("velocity estimate vs truth"), "{text}");
+    assert!(out.join("velocity.png").exists() && out.join("levelling.png").exists());
+    println!("{text}");
+}

@@ -112,5 +112,9 @@ pub fn plot(args: PlotArgs) -> anyhow::Result<i32> {
     for f in figures {
         println!("{}", f.display());
     }
+    // A simulated plant's recording carries the truth: the estimate's error is a number.
+    if let Some(e) = crate::record::plot::Series::read(&args.file)?.velocity_error() {
+        println!("{e}");
+    }
     Ok(0)
 }

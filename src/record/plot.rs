@@ -13,7 +13,7 @@ use plotters::style::FontStyle;
 use serde::Deserialize;
 
 use crate::record::recorder::{
-    TOPIC_IMU, TOPIC_JOINT_COMMANDS, TOPIC_JOINT_STATES, TOPIC_POLICY, TOPIC_STATE,
+    TOPIC_IMU, TOPIC_JOINT_COMMANDS, TOPIC_JOINT_STATES, TOPIC_POLICY, TOPIC_STATE, TOPIC_TRUTH,
 };
 use crate::record::{RecordError, cdr, read_messages};
 use crate::robot::joints::SDK_JOINT_NAMES;
@@ -57,7 +57,42 @@ pub struct Series {
     pub rate_hz: Option<f64>,
     /// Where a safety trip latched: time and cause.
     pub trips: Vec<(f64, String)>,
+    /// Log times (ns) of the policy steps, for pairing with the truth.
+    pub policy_log_ns: Vec<u64>,
+    /// A simulated plant's ground truth: time (s, ns) and the trunk's body-frame velocity.
+    pub truth_t_s: Vec<f64>,
+    pub truth_log_ns: Vec<u64>,
+    pub truth_vel_body_mps: Vec<[f64; 3]>,
 }
+
+/// The policy's velocity estimate against the true body-frame velocity.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VelocityError {
+    /// Policy steps with a truth sample within 10 ms.
+    pub pairs: usize,
+    /// RMS of estimate − truth, x / y / z, m/s.
+    pub rms_mps: [f64; 3],
+    /// RMS of the horizontal error, m/s.
+    pub rms_xy_mps: f64,
+}
+
+impl std::fmt::Display for VelocityError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "velocity estimate vs truth ({} policy steps): RMS x {:.3}, y {:.3}, z {:.3} m/s, horizontal {:.3} m/s",
+            self.pairs, self.rms_mps[0], self.rms_mps[1], self.rms_mps[2], self.rms_xy_mps
+        )
+    }
+}
+
+#[derive(Deserialize)]
+struct TruthFields {
+    vel_body_mps: [f64; 3],
+}
+
+/// A policy step further than this from every truth sample is not compared.
+const MAX_PAIR_GAP_NS: u64 = 10_000_000;
 
 #[derive(Deserialize)]
 struct StateFields {
@@ -125,7 +160,15 @@ impl Series {
                 TOPIC_POLICY => {
                     if let Ok(f) = serde_json::from_slice::<PolicyFields>(m.data) {
                         s.policy_t_s.push(t);
+                        s.policy_log_ns.push(m.log_time_ns);
                         s.est_vel_mps.push(f.est_vel_mps);
+                    }
+                }
+                TOPIC_TRUTH => {
+                    if let Ok(f) = serde_json::from_slice::<TruthFields>(m.data) {
+                        s.truth_t_s.push(t);
+                        s.truth_log_ns.push(m.log_time_ns);
+                        s.truth_vel_body_mps.push(f.vel_body_mps);
                     }
                 }
                 TOPIC_IMU => {
@@ -167,6 +210,43 @@ impl Series {
             });
         }
         Ok(s)
+    }
+
+    /// Each policy step's estimate against the truth sample nearest in time (None without truth).
+    pub fn velocity_error(&self) -> Option<VelocityError> {
+        let mut truth: Vec<(u64, [f64; 3])> = self
+            .truth_log_ns
+            .iter()
+            .copied()
+            .zip(self.truth_vel_body_mps.iter().copied())
+            .collect();
+        truth.sort_by_key(|t| t.0);
+        let mut sum = [0.0; 3];
+        let mut pairs = 0usize;
+        for (ns, est) in self.policy_log_ns.iter().zip(&self.est_vel_mps) {
+            let k = truth.partition_point(|t| t.0 < *ns);
+            let near = [k.checked_sub(1), Some(k)]
+                .into_iter()
+                .flatten()
+                .filter_map(|i| truth.get(i))
+                .min_by_key(|t| t.0.abs_diff(*ns));
+            let Some((tn, v)) = near else { continue };
+            if tn.abs_diff(*ns) > MAX_PAIR_GAP_NS {
+                continue;
+            }
+            for a in 0..3 {
+                sum[a] += (est[a] - v[a]).powi(2);
+            }
+            pairs += 1;
+        }
+        (pairs > 0).then(|| {
+            let n = pairs as f64;
+            VelocityError {
+                pairs,
+                rms_mps: sum.map(|x| (x / n).sqrt()),
+                rms_xy_mps: ((sum[0] + sum[1]) / n).sqrt(),
+            }
+        })
     }
 
     /// [start, end) of each stretch with D = 1, seconds.
@@ -538,15 +618,27 @@ fn levelling(s: &Series, path: &Path, name: &str) -> Result<(), RecordError> {
 fn velocity(s: &Series, path: &Path, name: &str) -> Result<(), RecordError> {
     let root = BitMapBackend::new(path, (1600, 1100)).into_drawing_area();
     tryp!(root.fill(&WHITE), path);
-    title(
-        &root,
-        "Commanded vs estimated velocity",
-        &format!(
-            "{name}  ·  {} policy steps  ·  estimate = the policy's body-frame velocity output; yaw rate measured by the IMU",
-            s.policy_t_s.len()
+    let err = s.velocity_error();
+    let (heading, sub) = match &err {
+        Some(e) => (
+            "Commanded, estimated and true velocity",
+            format!(
+                "{name}  ·  {} policy steps  ·  estimate − truth RMS: vx {:.3}, vy {:.3} m/s (horizontal {:.3})  ·  truth = the plant's trunk velocity, body frame",
+                s.policy_t_s.len(),
+                e.rms_mps[0],
+                e.rms_mps[1],
+                e.rms_xy_mps
+            ),
         ),
-        path,
-    )?;
+        None => (
+            "Commanded vs estimated velocity",
+            format!(
+                "{name}  ·  {} policy steps  ·  estimate = the policy's body-frame velocity output; yaw rate measured by the IMU",
+                s.policy_t_s.len()
+            ),
+        ),
+    };
+    title(&root, heading, &sub, path)?;
     let body = root.margin(80, 10, 10, 20);
     let panels = body.split_evenly((3, 1));
     let spans = s.docking_spans();
@@ -565,8 +657,17 @@ fn velocity(s: &Series, path: &Path, name: &str) -> Result<(), RecordError> {
         } else {
             (&s.imu_t_s, s.yaw_rate_radps.clone())
         };
+        let truth: Vec<f64> = if axis < 2 {
+            s.truth_vel_body_mps.iter().map(|v| v[axis]).collect()
+        } else {
+            Vec::new()
+        };
         let y = range_of(
-            s.command.iter().map(|c| c[axis]).chain(est.iter().copied()),
+            s.command
+                .iter()
+                .map(|c| c[axis])
+                .chain(est.iter().copied())
+                .chain(truth.iter().copied()),
             0.2,
             0.2,
         );
@@ -591,6 +692,18 @@ fn velocity(s: &Series, path: &Path, name: &str) -> Result<(), RecordError> {
         tryp!(mesh.draw(), path);
         tryp!(shade_docking(&mut c, &spans, &y, k == 0), path);
         tryp!(mark_trips(&mut c, &s.trips, &y, k == 0), path);
+        if !truth.is_empty() {
+            tryp!(
+                line(
+                    &mut c,
+                    decimate(&s.truth_t_s, |i| truth[i], BUCKETS),
+                    C_GREEN,
+                    2,
+                    Some(["true vx", "true vy"][axis])
+                ),
+                path
+            );
+        }
         tryp!(
             line(
                 &mut c,

@@ -16,7 +16,7 @@ use crate::config::Config;
 use crate::control::signals;
 use crate::control::{Mode, TripCause};
 use crate::ipc::service::{self as ipcsvc, IpcError};
-use crate::ipc::types::LocoState;
+use crate::ipc::types::{LocoState, PlantTruth};
 use crate::record::RecordError;
 use crate::record::cdr;
 use crate::record::mcap::{Channel, Compression, McapWriter, Schema};
@@ -29,6 +29,8 @@ pub const TOPIC_STATE: &str = "/himha/state";
 pub const TOPIC_POLICY: &str = "/himha/policy";
 pub const TOPIC_EST_VELOCITY: &str = "/himha/est_velocity";
 pub const TOPIC_RECORDER: &str = "/himha/recorder";
+/// The plant's ground truth (simulated plants), as JSON, stamped with its wall-clock time.
+pub const TOPIC_TRUTH: &str = "/himha/truth";
 
 /// Name of the metadata record a closed file ends with.
 pub const METADATA_RECORDER: &str = "himha.recorder";
@@ -40,6 +42,7 @@ const CH_STATE: u16 = 4;
 const CH_POLICY: u16 = 5;
 const CH_EST_VELOCITY: u16 = 6;
 const CH_RECORDER: u16 = 7;
+const CH_TRUTH: u16 = 8;
 
 /// How the recorder writes (from `[record]`, plus what the plots want to know of the robot).
 #[derive(Debug, Clone)]
@@ -210,7 +213,19 @@ pub fn record(s: &RecorderSettings, opts: &RecordOptions) -> Result<RecordReport
     let mut rec = Session::new(s);
     let mut last_sample = Instant::now();
     let mut seen_any = false;
+    // A simulated plant's ground truth, once it appears (a real robot has none).
+    let mut truth = None;
+    let mut truth_checked = Instant::now() - Duration::from_secs(1);
     let ended_because = loop {
+        if truth.is_none() && truth_checked.elapsed() >= Duration::from_secs(1) {
+            truth_checked = Instant::now();
+            truth = ipcsvc::truth_subscriber(&node, &s.instance, 256)?;
+        }
+        if let Some(t) = &truth {
+            while let Ok(Some(sample)) = t.receive() {
+                rec.on_truth(sample.payload());
+            }
+        }
         let mut got = 0usize;
         loop {
             let sample = match sub.receive() {
@@ -420,6 +435,17 @@ impl<'a> Session<'a> {
             repeated: 0,
         });
         Ok(())
+    }
+
+    /// A ground-truth sample goes into the open file at its own wall-clock time.
+    fn on_truth(&mut self, t: &PlantTruth) {
+        let Some(f) = self.file.as_mut() else {
+            return;
+        };
+        let b = &mut self.buf;
+        b.clear();
+        serde_json::to_writer(&mut *b, &TruthJson::new(t)).expect("JSON into memory");
+        f.w.add_message(CH_TRUTH, t.seq as u32, t.utc_ns, t.utc_ns, b);
     }
 
     fn write_tick(&mut self, st: &LocoState, log_ns: u64, gap: u64) {
@@ -705,6 +731,48 @@ fn json_schema(title: &str, properties: serde_json::Value) -> Vec<u8> {
     serde_json::to_vec_pretty(&v).expect("schema")
 }
 
+/// `/himha/truth`: a [`PlantTruth`] as JSON.
+#[derive(Serialize, serde::Deserialize, Debug, Clone, PartialEq)]
+pub struct TruthJson {
+    pub seq: u64,
+    pub utc_ns: u64,
+    pub sim_time_s: f64,
+    pub pos_m: [f64; 3],
+    pub quat_wxyz: [f32; 4],
+    pub vel_world_mps: [f32; 3],
+    pub vel_body_mps: [f32; 3],
+    pub ang_vel_body_radps: [f32; 3],
+    pub rpy_rad: [f32; 3],
+    pub tilt_rad: f32,
+    pub height_m: f32,
+    pub q_rad: [f32; 12],
+    pub foot_force_n: [f32; 4],
+    pub foot_contact: [u8; 4],
+    pub falls: u32,
+}
+
+impl TruthJson {
+    fn new(t: &PlantTruth) -> TruthJson {
+        TruthJson {
+            seq: t.seq,
+            utc_ns: t.utc_ns,
+            sim_time_s: t.sim_time_ns as f64 * 1e-9,
+            pos_m: t.pos_m,
+            quat_wxyz: t.quat_wxyz,
+            vel_world_mps: t.vel_world_mps,
+            vel_body_mps: t.vel_body_mps,
+            ang_vel_body_radps: t.ang_vel_body_radps,
+            rpy_rad: t.rpy_rad,
+            tilt_rad: t.tilt_rad,
+            height_m: t.height_m,
+            q_rad: t.q_rad,
+            foot_force_n: t.foot_force_n,
+            foot_contact: t.foot_contact,
+            falls: t.falls,
+        }
+    }
+}
+
 fn schemas() -> Vec<Schema> {
     use serde_json::json;
     let int = json!({"type": "integer"});
@@ -775,6 +843,12 @@ fn schemas() -> Vec<Schema> {
         "tick": int, "first_tick": int, "ticks_recorded": int, "ticks_dropped": int,
         "gaps": int, "gap_ticks": int, "ticks_repeated": int,
     });
+    let truth = json!({
+        "seq": int, "utc_ns": int, "sim_time_s": num, "pos_m": vec_n(3), "quat_wxyz": vec_n(4),
+        "vel_world_mps": vec_n(3), "vel_body_mps": vec_n(3), "ang_vel_body_radps": vec_n(3),
+        "rpy_rad": vec_n(3), "tilt_rad": num, "height_m": num, "q_rad": vec_n(12),
+        "foot_force_n": vec_n(4), "foot_contact": vec_n(4), "falls": int,
+    });
     let ros = |id, name: &str, text: String| Schema {
         id,
         name: name.to_owned(),
@@ -798,6 +872,7 @@ fn schemas() -> Vec<Schema> {
         js(4, "himha.State", state),
         js(5, "himha.PolicyStep", policy),
         js(6, "himha.Recorder", recorder),
+        js(7, "himha.PlantTruth", truth),
     ]
 }
 
@@ -861,6 +936,16 @@ fn channels(s: &RecorderSettings) -> Vec<Channel> {
             BTreeMap::new(),
         ),
         ch(CH_RECORDER, 6, TOPIC_RECORDER, "json", BTreeMap::new()),
+        ch(
+            CH_TRUTH,
+            7,
+            TOPIC_TRUTH,
+            "json",
+            meta(&[(
+                "frame",
+                "trunk origin; vel_body_mps in the trunk frame".into(),
+            )]),
+        ),
     ]
 }
 
