@@ -74,6 +74,17 @@ enum Cmd {
         #[arg(long)]
         instance: Option<String>,
     },
+    /// The MJCF of a MuJoCo scene (the model file with the scene's terrain), for tools.
+    Scene {
+        /// flat, slope:<deg>, stairs:<step cm>, track:stairs, track:slopes.
+        name: String,
+        /// Take plant.mujoco.model from this file (default: assets/aliengo/aliengo.xml).
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// Write here instead of stdout.
+        #[arg(long, value_name = "FILE")]
+        out: Option<PathBuf>,
+    },
     /// Wire frame tools.
     Wire {
         #[command(subcommand)]
@@ -224,6 +235,9 @@ fn real_main() -> Result<i32> {
             },
             instance,
         ),
+        Cmd::Scene { name, config, out } => {
+            cli::plant::scene_xml(&name, config.as_deref(), out.as_deref())
+        }
         Cmd::Wire {
             cmd: WireCmd::Decode { file },
         } => cli::wire::decode(&file),

@@ -4,10 +4,10 @@ use std::net::SocketAddr;
 use std::path::Path;
 use std::time::Duration;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 
 use himha::control::signals;
-use himha::plant::PlantOptions;
+use himha::plant::{PlantOptions, Scene};
 
 use crate::cli::sim::PlantArgs;
 use crate::cli::{Overrides, load_config};
@@ -41,6 +41,27 @@ pub fn plant(
     if s.truth.is_some() {
         let scene = cfg.plant.mujoco.scene.parse().ok();
         println!("{}", plant.truth_stats().summary(scene.as_ref()));
+    }
+    Ok(0)
+}
+
+/// `himha scene NAME`: the composed MJCF, so tools (the renderer, a trainer) load the very scene.
+pub fn scene_xml(name: &str, config: Option<&Path>, out: Option<&Path>) -> Result<i32> {
+    let scene: Scene = name.parse()?;
+    let model = match config {
+        Some(c) => {
+            let cfg = load_config(c, &Overrides::none())?;
+            cfg.resolve(&cfg.plant.mujoco.model)
+        }
+        None => crate::cli::find_config(Path::new("assets/aliengo/aliengo.xml")),
+    };
+    let text = std::fs::read_to_string(&model).with_context(|| format!("{}", model.display()))?;
+    let xml = scene
+        .compose(&text)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", model.display()))?;
+    match out {
+        Some(p) => std::fs::write(p, xml).with_context(|| format!("{}", p.display()))?,
+        None => print!("{xml}"),
     }
     Ok(0)
 }
