@@ -1078,6 +1078,21 @@ mod tests {
     }
 
     #[test]
+    fn a_bad_scene_is_named_with_its_key() {
+        let e = parse("[plant.mujoco]\nscene = \"hills\"\n").unwrap_err();
+        assert!(
+            e.contains("plant.mujoco.scene") && e.contains("hills"),
+            "{e}"
+        );
+        assert!(
+            e.contains("track:stairs"),
+            "the known scenes are listed: {e}"
+        );
+        let e = parse("[plant]\nphysics = \"bullet\"\n").unwrap_err();
+        assert!(e.contains("physics"), "{e}");
+    }
+
+    #[test]
     fn joint_map_must_be_a_permutation() {
         let e = parse("[joints]\nsdk_index_of_policy = [0,0,1,2,3,4,5,6,7,8,9,10]\n").unwrap_err();
         assert!(e.contains("joints.sdk_index_of_policy"), "{e}");

@@ -430,3 +430,39 @@ fn a_recorded_mujoco_sim_plots_the_estimate_against_the_truth_and_summarises_the
     assert!(out.join("velocity.png").exists() && out.join("levelling.png").exists());
     println!("{text}");
 }
+
+#[test]
+fn a_bad_scene_is_refused_by_name() {
+    for args in [
+        &[
+            "sim",
+            "--plant",
+            "mujoco",
+            "--scene",
+            "hills",
+            "--duration",
+            "1",
+        ][..],
+        &[
+            "plant",
+            "--config",
+            "config/sim.toml",
+            "--physics",
+            "mujoco",
+            "--scene",
+            "slope:75",
+        ],
+    ] {
+        let out = Command::new(BIN)
+            .args(args)
+            .current_dir(root())
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {e}");
+        assert!(
+            e.contains("unknown scene") && e.contains("expected flat"),
+            "{e}"
+        );
+    }
+}
