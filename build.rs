@@ -119,7 +119,9 @@ fn fail(why: &str) -> ! {
 
 /// Downloads the wheel `spec` (e.g. `mujoco==3.17.0`) and extracts `member` to `lib`.
 fn fetch(spec: &str, member: &str, dest: &Path, lib: &Path) -> Result<(), String> {
-    let staging = dest.with_extension("partial");
+    let mut staging = dest.as_os_str().to_owned();
+    staging.push(".partial");
+    let staging = PathBuf::from(staging);
     let _ = std::fs::remove_dir_all(&staging);
     std::fs::create_dir_all(&staging).map_err(|e| e.to_string())?;
     let python = env::var("PYTHON").unwrap_or_else(|_| "python3".into());
