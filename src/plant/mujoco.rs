@@ -416,6 +416,60 @@ mod tests {
     }
 
     #[test]
+    fn every_scene_loads_with_the_robot_lying_in_front_of_its_terrain() {
+        for name in [
+            "stairs:15",
+            "track:stairs",
+            "track:slopes",
+            "slope:-10",
+            "slope:30",
+        ] {
+            let p = plant(name);
+            let t = p.truth().unwrap();
+            assert!((0.045..0.075).contains(&t.height_m), "{name}: {t:?}");
+            // Terrain ahead, where the scene says it is.
+            let ahead = p
+                .scene()
+                .ground_height_m(crate::plant::scene::START_GAP_M + 0.2);
+            assert!(name.starts_with("slope") || ahead > 0.02, "{name}: {ahead}");
+        }
+    }
+
+    #[test]
+    fn the_terrain_in_mujoco_is_where_the_scene_definition_puts_it() {
+        // What a trainer reimplements is checked against what MuJoCo collides with.
+        for name in [
+            "stairs:12",
+            "track:stairs",
+            "track:slopes",
+            "slope:15",
+            "slope:-25",
+        ] {
+            let mut p = plant(name);
+            let scene = p.scene();
+            let trunk = p.model().name_to_id(MjtObjBase::mjOBJ_BODY, "trunk");
+            let mut x = -2.9;
+            while x < 80.5 {
+                // Between treads the ground steps; a ray exactly there may hit either side.
+                let frac = ((x - crate::plant::scene::START_GAP_M) / 0.4).fract().abs();
+                if (0.05..0.95).contains(&frac) {
+                    let (geom, d) =
+                        p.data
+                            .ray(&[x, 0.3, 10.0], &[0.0, 0.0, -1.0], None, true, trunk, None);
+                    assert!(geom.is_some(), "{name}: nothing under x = {x}");
+                    let z = 10.0 - d;
+                    let want = scene.ground_height_m(x);
+                    assert!(
+                        (z - want).abs() < 2e-3,
+                        "{name}: x {x}: MuJoCo {z}, definition {want}"
+                    );
+                }
+                x += 0.13;
+            }
+        }
+    }
+
+    #[test]
     fn a_missing_model_or_part_is_named() {
         let cfg = PlantConfig::default();
         let e = MujocoPlant::new(&cfg, Path::new("/nonexistent.xml"), Scene::Flat)
