@@ -1,0 +1,297 @@
+//! `himha sim`: the service and a plant on loopback in one process, with an optional scripted
+//! session driven over the same IPC the CLI uses.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+
+use himha::config::{Config, PlantPhysics};
+use himha::control::Mode;
+use himha::control::service::run_service;
+use himha::control::signals;
+use himha::ipc::service::{self as ipcsvc, IpcError};
+use himha::ipc::types::{CommandMsg, kind};
+use himha::plant::{EstimateError, EstimatePairing, PlantOptions, Scene};
+
+use crate::cli::service::{print_summary, start_link, start_recorder, stop_link, stop_recorder};
+use crate::cli::{Overrides, load_config, options};
+
+/// Which plant, on which scene (over the `[plant]` section).
+#[derive(Args, Clone, Default)]
+pub struct PlantArgs {
+    /// The plant's physics (overrides plant.physics).
+    #[arg(long, value_enum)]
+    pub plant: Option<PlantPhysics>,
+    /// The MuJoCo scene: flat, slope:<deg>, stairs:<step cm>, track:stairs, track:slopes
+    /// (overrides plant.mujoco.scene).
+    #[arg(long, value_name = "NAME")]
+    pub scene: Option<String>,
+}
+
+impl PlantArgs {
+    /// Applies the options; a bad scene name is refused with the list of scenes.
+    pub fn apply(&self, cfg: &mut Config) -> Result<()> {
+        if let Some(p) = self.plant {
+            cfg.plant.physics = p;
+        }
+        if let Some(s) = &self.scene {
+            s.parse::<Scene>().with_context(|| format!("--scene {s}"))?;
+            cfg.plant.mujoco.scene = s.clone();
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+pub enum Script {
+    Demo,
+    None,
+}
+
+/// The plant on loopback, the service, and (with `--script demo`) a short session driven over
+/// the same IPC the CLI uses.
+pub fn sim(
+    config: &Path,
+    over: &Overrides,
+    duration: f64,
+    script: Script,
+    plant_args: &PlantArgs,
+    summary_json: Option<&Path>,
+) -> Result<i32> {
+    let mut cfg = load_config(config, over)?;
+    plant_args.apply(&mut cfg)?;
+    signals::install();
+    let plant = himha::plant::spawn_configured(
+        &cfg,
+        cfg.robot.address,
+        PlantOptions {
+            truth_instance: Some(cfg.ipc.instance.clone()),
+        },
+    )?;
+    cfg.robot.address = plant.addr();
+    println!(
+        "himha sim: {} on {}, policy {}",
+        plant.describe(),
+        plant.addr(),
+        cfg.resolve(&cfg.policy.model).display()
+    );
+    let opts = options(&cfg, Some(duration));
+    let driver = (script == Script::Demo).then(|| {
+        let instance = cfg.ipc.instance.clone();
+        let stand_s = cfg.modes.stand_duration_s as f64;
+        std::thread::spawn(move || demo_script(&instance, stand_s, duration))
+    });
+    let watch_stop = Arc::new(AtomicBool::new(false));
+    let watcher = (cfg.plant.physics == PlantPhysics::Mujoco).then(|| {
+        let instance = cfg.ipc.instance.clone();
+        let stop = Arc::clone(&watch_stop);
+        std::thread::spawn(move || watch_estimate(&instance, &stop))
+    });
+    let link = start_link(&cfg)?;
+    let recorder = start_recorder(&cfg)?;
+    let summary = run_service(&cfg, opts);
+    watch_stop.store(true, Ordering::Relaxed);
+    stop_link(link);
+    stop_recorder(recorder);
+    let summary = summary?;
+    if let Some(d) = driver {
+        match d.join() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => println!("demo script: {e:#}"),
+            Err(_) => println!("demo script panicked"),
+        }
+    }
+    let estimate = match watcher.map(|w| w.join()) {
+        Some(Ok(Ok(e))) => e.summary(),
+        Some(Ok(Err(e))) => {
+            println!("velocity estimate vs truth: {e}");
+            None
+        }
+        Some(Err(_)) => {
+            println!("velocity estimate watcher panicked");
+            None
+        }
+        None => None,
+    };
+    print_summary(&summary);
+    let ps = plant.status();
+    println!(
+        "plant: {} commands, {} replies; joints now (rad) {:?}",
+        ps.commands,
+        ps.replies,
+        ps.q_rad.map(|q| (q * 1000.0).round() / 1000.0)
+    );
+    let scene = cfg.plant.mujoco.scene.parse::<Scene>().ok();
+    let truth = (ps.truth.is_some()).then(|| plant.truth_stats().summary(scene.as_ref()));
+    if let Some(t) = &truth {
+        println!("{t}");
+    }
+    if let Some(e) = &estimate {
+        println!(
+            "velocity estimate vs truth ({} policy steps): RMS x {:.3}, y {:.3}, z {:.3} m/s, horizontal {:.3} m/s",
+            e.pairs, e.rms_mps[0], e.rms_mps[1], e.rms_mps[2], e.rms_xy_mps
+        );
+    }
+    if let Some(path) = summary_json {
+        let v = crate::cli::summary::run_json(
+            &summary,
+            &cfg,
+            plant.describe(),
+            &ps,
+            truth.as_ref(),
+            estimate.as_ref(),
+        );
+        std::fs::write(path, serde_json::to_string_pretty(&v)? + "\n")
+            .with_context(|| format!("--summary-json {}", path.display()))?;
+        println!("summary -> {}", path.display());
+    }
+    plant.stop();
+    Ok(0)
+}
+
+fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
+    let start = Instant::now();
+    let node = loop {
+        // The service creates its IPC right after loading the policy.
+        match ipcsvc::node(instance, &format!("himha_demo_{}", std::process::id())) {
+            Ok(n) => break n,
+            Err(e) if start.elapsed() > Duration::from_secs(10) => return Err(e.into()),
+            Err(_) => std::thread::sleep(Duration::from_millis(50)),
+        }
+    };
+    let client = loop {
+        match ipcsvc::command_client(&node, instance) {
+            Ok(c) => break c,
+            Err(e) if start.elapsed() > Duration::from_secs(10) => return Err(e.into()),
+            Err(_) => std::thread::sleep(Duration::from_millis(50)),
+        }
+    };
+    let t0 = Instant::now();
+    let at = |s: f64| {
+        let t = t0 + Duration::from_secs_f64(s);
+        if let Some(d) = t.checked_duration_since(Instant::now()) {
+            std::thread::sleep(d);
+        }
+    };
+    let say = |k: u32, args: [f32; 4]| -> Result<()> {
+        let r = ipcsvc::call(
+            &client,
+            instance,
+            CommandMsg {
+                kind: k,
+                source: 0,
+                args,
+            },
+            Duration::from_secs(1),
+        )?;
+        println!("[{:6.2} s] {}", t0.elapsed().as_secs_f64(), r.text());
+        Ok(())
+    };
+    let scale = (duration / 14.0).min(1.0);
+    at(0.5 * scale);
+    say(kind::STAND, [0.0; 4])?;
+    let walk_at = 0.5 * scale + stand_s + 0.3;
+    let dock_at = walk_at + 2.5 * scale;
+    let dock_off_at = dock_at + 4.0 * scale;
+    let walk_until = dock_off_at + 0.5 * scale;
+    at(walk_at);
+    // Walking renews its command like `himha walk` does (it lapses after `command.timeout_s`);
+    // the docking request arrives while walking and its lease is refreshed like a UAV would.
+    let velocity = [0.3, 0.0, 0.0];
+    let walk = |kind: u32, left_s: f64| CommandMsg {
+        kind,
+        source: 0,
+        args: [velocity[0], velocity[1], velocity[2], left_s as f32],
+    };
+    let r = ipcsvc::call(
+        &client,
+        instance,
+        walk(kind::WALK, walk_until - walk_at),
+        Duration::from_secs(1),
+    )?;
+    println!("[{:6.2} s] {}", t0.elapsed().as_secs_f64(), r.text());
+    let dock_on = CommandMsg {
+        kind: kind::DOCK_ON,
+        source: 0,
+        args: [1.0, 0.0, 0.0, 0.0],
+    };
+    let (mut next_lease_at, mut undocked) = (dock_at, false);
+    let mut t = walk_at;
+    while t + 0.1 < walk_until {
+        t += 0.1;
+        at(t);
+        let renew = walk(kind::WALK_RENEW, walk_until - t);
+        ipcsvc::call(&client, instance, renew, Duration::from_secs(1))?;
+        if t >= next_lease_at && t < dock_off_at {
+            if next_lease_at == dock_at {
+                say(dock_on.kind, dock_on.args)?;
+            } else {
+                ipcsvc::call(&client, instance, dock_on, Duration::from_secs(1))?;
+            }
+            next_lease_at = t + 0.3;
+        }
+        if t >= dock_off_at && !undocked {
+            say(kind::DOCK_OFF, [0.0; 4])?;
+            undocked = true;
+        }
+    }
+    at(walk_until + 0.5 * scale);
+    say(kind::SIT, [0.0; 4])?;
+    Ok(())
+}
+
+/// Follows a running service's state and its plant's truth until `stop`, pairing the
+/// velocity estimate of every policy step in Locomotion or Docking with the truth.
+pub fn watch_estimate(
+    instance: &str,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<EstimateError, IpcError> {
+    let node = ipcsvc::node(instance, &format!("himha_estimate_{}", std::process::id()))?;
+    let mut state = None;
+    let mut truth = None;
+    let mut pairing = EstimatePairing::default();
+    let mut estimates: std::collections::VecDeque<(u64, [f64; 3])> = Default::default();
+    while !stop.load(Ordering::Relaxed) {
+        if state.is_none() {
+            state = ipcsvc::state_subscriber(&node, instance, 512).ok();
+        }
+        if truth.is_none() {
+            truth = ipcsvc::truth_subscriber(&node, instance, 512)?;
+        }
+        if let Some(sub) = &truth {
+            while let Ok(Some(t)) = sub.receive() {
+                let t = *t.payload();
+                pairing.add_truth(t.utc_ns, t.vel_body_mps.map(f64::from));
+            }
+        }
+        if let Some(sub) = &state {
+            while let Ok(Some(s)) = sub.receive() {
+                let s = *s.payload();
+                let walking = matches!(
+                    Mode::from_u8(s.mode),
+                    Some(Mode::Locomotion) | Some(Mode::Docking)
+                );
+                if walking && s.policy_ran != 0 && s.state_utc_ns != 0 {
+                    estimates.push_back((s.state_utc_ns, s.est_vel_mps.map(f64::from)));
+                }
+            }
+        }
+        // An estimate waits until the truth around it has arrived.
+        let newest_truth = pairing.newest_truth_ns();
+        while let Some(&(t, e)) = estimates.front() {
+            if t + himha::plant::truth::MAX_PAIR_GAP_NS > newest_truth
+                && !stop.load(Ordering::Relaxed)
+            {
+                break;
+            }
+            estimates.pop_front();
+            pairing.add_estimate(t, e);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Ok(pairing.error)
+}
