@@ -456,12 +456,15 @@ fn standing_up_from_lying_folded_is_allowed_but_not_folding_further() {
     ticks(&mut c, &with_q(&down, 8, -2.83), 1);
     let t = c.supervisor().latched().expect("tripped");
     assert_eq!((t.cause, t.joint), (TripCause::JointLimit, 8));
-    // A joint that has come in may not go back out.
+    // A knee may sag onto its stop under load part-way up (and when sitting), not past it;
+    // walking, the same knee trips well before the stop.
     let mut c = controller();
     accepted(&mut c, &down, Request::Stand);
     let half = toward(&down, &up, 0.5);
     ticks(&mut c, &half, 10);
-    ticks(&mut c, &with_q(&half, 2, -2.73), 1);
+    ticks(&mut c, &with_q(&half, 2, -2.80), 10);
+    assert!(c.supervisor().latched().is_none());
+    ticks(&mut c, &with_q(&half, 2, -2.83), 1);
     assert_eq!(
         c.supervisor().latched().map(|t| t.cause),
         Some(TripCause::JointLimit)

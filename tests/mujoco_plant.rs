@@ -90,6 +90,16 @@ fn start(scene: &str) -> Sim {
 }
 
 impl Sim {
+    /// A CLI command left running (`himha walk` stays in the foreground, renewing).
+    fn cli_running(&self, args: &[&str]) -> std::process::Child {
+        Command::new(BIN)
+            .args(args)
+            .args(["--instance", &self.instance])
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap()
+    }
+
     fn cli(&self, args: &[&str]) -> Output {
         Command::new(BIN)
             .args(args)
@@ -242,7 +252,7 @@ fn walking_the_random_network_downhill_falls_and_the_imu_trips_it() {
     let s = start("slope:-10");
     s.stand();
     assert_eq!(s.must_status()["trips"], 0);
-    s.ok(&["walk", "--vx", "0.5", "--for", "10"]);
+    let mut walk = s.cli_running(&["walk", "--vx", "0.5", "--for", "10"]);
     let walk_at = Instant::now();
     let mut first_over: Option<(Instant, GroundTruth)> = None;
     let mut damped_at = None;
@@ -279,6 +289,8 @@ fn walking_the_random_network_downhill_falls_and_the_imu_trips_it() {
     let v = s.must_status();
     assert_eq!(v["mode"], "Damping");
     assert!(is_damping(&s.plant.status().last_cmd.unwrap()));
+    // The walk's renewal is refused once the trip is latched: the CLI ends, exit 2.
+    assert_eq!(walk.wait().unwrap().code(), Some(2));
 }
 
 #[test]

@@ -379,10 +379,9 @@ impl<E: PolicyEngine> Controller<E> {
         self.velocity_until = self.tick;
     }
 
-    /// Starts a StandUp or SitDown ramp to `to` from `from`; `q` is the measured pose.
-    fn start_ramp(&mut self, mode: Mode, from: Sdk<f32>, to: Sdk<f32>, ticks: u64, q: Sdk<f32>) {
+    /// Starts a StandUp or SitDown ramp to `to` from `from`.
+    fn start_ramp(&mut self, mode: Mode, from: Sdk<f32>, to: Sdk<f32>, ticks: u64) {
         self.ramp = Ramp { from, to, ticks };
-        self.supervisor.begin_ramp(&q);
         self.enter(mode);
     }
 
@@ -432,14 +431,14 @@ impl<E: PolicyEngine> Controller<E> {
                 match self.mode {
                     Mode::Passive | Mode::Damping => {
                         let (to, ticks) = (self.default_pose, self.stand_ticks);
-                        self.start_ramp(Mode::StandUp, q, to, ticks, q);
+                        self.start_ramp(Mode::StandUp, q, to, ticks);
                         Ok(())
                     }
                     // From walking: back to a still stand at the default pose, from the
                     // target last sent so the holding torque carries on.
                     Mode::Locomotion | Mode::Docking => {
                         let (to, ticks) = (self.default_pose, self.stand_ticks / 4);
-                        self.start_ramp(Mode::StandUp, self.q_sent, to, ticks, q);
+                        self.start_ramp(Mode::StandUp, self.q_sent, to, ticks);
                         Ok(())
                     }
                     Mode::StandUp => Ok(()),
@@ -513,7 +512,7 @@ impl<E: PolicyEngine> Controller<E> {
                     // must not drop in one step.
                     Mode::StandUp | Mode::Locomotion | Mode::Docking => {
                         let (to, ticks) = (self.sit_pose, self.sit_ticks);
-                        self.start_ramp(Mode::SitDown, self.q_sent, to, ticks, measured_q(st));
+                        self.start_ramp(Mode::SitDown, self.q_sent, to, ticks);
                         Ok(())
                     }
                     Mode::SitDown => Ok(()),

@@ -165,13 +165,10 @@ pub struct Supervisor {
     /// within `joints.stop_margin_rad` of the mechanical stops.
     trip_min_rad: Sdk<f32>,
     trip_max_rad: Sdk<f32>,
-    /// The mechanical range: beyond it (by `limit_margin_rad`) a joint is never cleared.
+    /// The mechanical range: beyond it (by `limit_margin_rad`) a joint trips in StandUp and
+    /// SitDown, and is never cleared.
     mech_min_rad: Sdk<f32>,
     mech_max_rad: Sdk<f32>,
-    /// In a ramp: the window each joint may be in, widened to where it started and
-    /// narrowed again as it moves in.
-    allow_min_rad: Sdk<f32>,
-    allow_max_rad: Sdk<f32>,
     power_limit_w: f32,
     power_trip_count: u32,
     estop_mask: u16,
@@ -223,8 +220,6 @@ impl Supervisor {
             trip_max_rad: Sdk(trip_max),
             mech_min_rad: Sdk(std::array::from_fn(|i| j.mech_limits_rad(i)[0])),
             mech_max_rad: Sdk(std::array::from_fn(|i| j.mech_limits_rad(i)[1])),
-            allow_min_rad: Sdk(trip_min),
-            allow_max_rad: Sdk(trip_max),
             power_limit_w: s.power_limit_w,
             power_trip_count: s.power_trip_count,
             estop_mask: button_mask(&s.estop_buttons).expect("validated at load"),
@@ -268,21 +263,6 @@ impl Supervisor {
     /// The trip window `[lo, hi]` of SDK joint `i` in Locomotion and Docking.
     pub fn trip_limits_rad(&self, i: usize) -> [f32; 2] {
         [self.trip_min_rad.0[i], self.trip_max_rad.0[i]]
-    }
-
-    /// A StandUp or SitDown ramp starts from the measured pose `q`: a joint outside its trip
-    /// window (legs folded on the ground) may stay where it is, within tolerance, and
-    /// may move in; never beyond its mechanical stop.
-    pub fn begin_ramp(&mut self, q: &Sdk<f32>) {
-        let m = self.limit_margin_rad;
-        for i in 0..NUM_JOINTS {
-            self.allow_min_rad.0[i] = self.trip_min_rad.0[i]
-                .min(q.0[i] - m)
-                .max(self.mech_min_rad.0[i] - m);
-            self.allow_max_rad.0[i] = self.trip_max_rad.0[i]
-                .max(q.0[i] + m)
-                .min(self.mech_max_rad.0[i] + m);
-        }
     }
 
     /// Checks one tick. Silence, bad frames, fall, limits and power only matter in the modes
@@ -333,9 +313,17 @@ impl Supervisor {
         if pitch.abs() > self.max_pitch_rad {
             self.trip(trip(TripCause::Fall, 255, pitch));
         }
+        // StandUp and SitDown fold and unfold the legs against the ground under the trunk's
+        // weight (a folded knee rests on its stop when lying, and sags toward it part-way up
+        // or down), slowly and with targets inside the stops: there only the mechanical stops
+        // themselves count. Locomotion and Docking trip before them.
         let outside = if scope == Scope::Ramp {
-            self.narrow_ramp_window(st);
-            outside(st, &self.allow_min_rad, &self.allow_max_rad, 0.0)
+            outside(
+                st,
+                &self.mech_min_rad,
+                &self.mech_max_rad,
+                self.limit_margin_rad,
+            )
         } else {
             outside(st, &self.trip_min_rad, &self.trip_max_rad, 0.0)
         };
@@ -349,19 +337,6 @@ impl Supervisor {
         }
         if self.power_counter > self.power_trip_count {
             self.trip(trip(TripCause::Power, 255, power));
-        }
-    }
-
-    /// A joint that has moved in toward its window may not go back out by more than the
-    /// tolerance.
-    fn narrow_ramp_window(&mut self, st: &LowState) {
-        let m = self.limit_margin_rad;
-        for i in 0..NUM_JOINTS {
-            let q = st.motors[i].q_rad;
-            self.allow_min_rad.0[i] =
-                self.allow_min_rad.0[i].max(self.trip_min_rad.0[i].min(q - m));
-            self.allow_max_rad.0[i] =
-                self.allow_max_rad.0[i].min(self.trip_max_rad.0[i].max(q + m));
         }
     }
 
