@@ -1,0 +1,1 @@
+"""HIM-HA trainer: vectorised MuJoCo Aliengo environment, Hybrid Internal Model estimator, PPO."""

@@ -1,0 +1,475 @@
+"""Vectorised Aliengo environment for HIM-HA training (MuJoCo rollout, numpy).
+
+Policy at 50 Hz: one `mujoco.rollout` call advances every environment by 4 physics steps of
+5 ms; the PD servos (Kp 40, Kd 2, torque-limited) act on every physics step. The action is
+delayed by a random 0..3 physics steps (0..15 ms) per episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from . import model as M
+from . import obs as O
+from . import terrain as T
+
+
+@dataclass
+class RewardWeights:
+    tracking_lin_vel: float = 1.0
+    tracking_ang_vel: float = 0.5
+    lin_vel_z: float = -2.0
+    dof_acc: float = -2.5e-7
+    joint_power: float = -2e-5
+    base_height: float = -10.0
+    action_rate: float = -0.01
+    smoothness: float = -0.01
+    foot_clearance: float = -0.01
+    collision: float = -1.0
+    dof_pos_limits: float = -10.0
+    feet_air_time: float = 1.0
+    diagonal_sync: float = 0.3
+    hip_pos: float = -1.0
+    stand_still: float = -0.2
+    # r_HA = alpha(D) max(gx^2 + gy^2 - delta, 0) + beta(D) (wx^2 + wy^2), entered with a minus
+    ha_alpha0: float = 0.2
+    ha_alpha1: float = 10.0
+    ha_beta0: float = 0.05
+    ha_beta1: float = 0.5
+    ha_delta: float = 0.001
+    termination: float = -10.0   # once, on a fall (not on a time-out): dying early never pays
+
+
+@dataclass
+class EnvConfig:
+    num_envs: int = 512
+    num_models: int = 8
+    episode_s: float = 20.0
+    terrain: str = "curriculum"          # "curriculum" or "flat"
+    levels: int = 10
+    columns: list = field(default_factory=lambda: list(T.TYPES_10))
+    terrain_seed: int = 0
+    base_height_target: float = 0.34
+    tracking_sigma: float = 0.25
+    air_time_target: float = 0.3
+    noise_level: float = 1.0
+    max_delay_steps: int = 3
+    push_interval_s: float = 16.0
+    push_vel: float = 1.0
+    force_interval_steps: int = 8
+    force_max: float = 30.0
+    randomise: bool = True
+    command_resample_s: float = 10.0
+    # D = 0 command ranges: start, full (the command curriculum interpolates)
+    vx_start: tuple = (-0.3, 0.6)
+    vx_full: tuple = (-1.0, 1.0)
+    vy_start: float = 0.2
+    vy_full: float = 0.5
+    wz_start: float = 0.5
+    wz_full: float = 1.0
+    # D = 1 (docking) limits, as config/aliengo.toml [command] docking_max_*
+    dock_vx: tuple = (-0.1, 0.3)
+    dock_vy: float = 0.1
+    dock_wz: float = 0.2
+    dock_episode_prob: float = 0.6
+    dock_on_s: tuple = (2.0, 5.0)
+    dock_off_s: tuple = (2.0, 6.0)
+    stand_prob: float = 0.1
+    default_start_prob: float = 0.5      # reset exactly in the default pose, at rest
+    height_x: tuple = (-0.5, 0.5, 11)
+    height_y: tuple = (-0.3, 0.3, 7)
+    rewards: RewardWeights = field(default_factory=RewardWeights)
+
+
+class AliengoEnv:
+    """num_envs Aliengos. step(actions) -> (obs_history, critic_obs, rewards, dones, info)."""
+
+    def __init__(self, cfg: EnvConfig, seed: int = 0, nthread: int = 2):
+        self.cfg = cfg
+        self.rng = np.random.default_rng(seed)
+        E = self.num_envs = cfg.num_envs
+        if cfg.terrain == "flat":
+            self.terrain = T.training_terrain(levels=1, columns=["flat"] * 4, flat=True)
+        else:
+            self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed)
+        self.hmap = self.terrain.hmap
+        self.models, self.minfo = M.build_models(
+            None if cfg.terrain == "flat" else self.hmap, cfg.num_models, self.rng, M.Randomisation() if cfg.randomise else None)
+        m0 = self.models[0]
+        self.layout = M.sensor_layout(m0)
+        self.datas = [mujoco.MjData(m0) for _ in range(nthread)]
+        self.nstate = mujoco.mj_stateSize(m0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        self.nsens = m0.nsensordata
+        self.control_spec = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_QFRC_APPLIED
+        self.ncontrol = m0.nu + m0.nv
+        self.tau_limit = M.torque_limits(m0)
+        self.q_lim = M.Q_LIMITS_SDK
+        # the file's joint ranges for the soft-limit penalty (90 %)
+        jr = m0.jnt_range[1:]
+        mid, half = jr.mean(1), (jr[:, 1] - jr[:, 0]) / 2
+        self.soft_lo, self.soft_hi = mid - 0.9 * half, mid + 0.9 * half
+        self.max_ep = int(round(cfg.episode_s / (M.DT * M.DECIMATION)))
+        self.dt = M.DT * M.DECIMATION
+        hx = np.linspace(*cfg.height_x[:2], cfg.height_x[2])
+        hy = np.linspace(*cfg.height_y[:2], cfg.height_y[2])
+        gx, gy = np.meshgrid(hx, hy, indexing="ij")
+        self.hpts = np.stack([gx.ravel(), gy.ravel()], 1)
+        self.num_obs = O.OBS_DIM * O.HISTORY_LEN
+        self.num_critic_obs = O.OBS_DIM + 3 + 3 + len(self.hpts) + 2
+        # buffers
+        self.state = np.zeros((E, self.nstate))
+        self.out_state = np.zeros((E, M.DECIMATION, self.nstate))
+        self.out_sens = np.zeros((E, M.DECIMATION, self.nsens))
+        self.ctrl = np.zeros((E, M.DECIMATION, self.ncontrol))
+        self.model_idx = np.zeros(E, dtype=np.int64)
+        self.model_list = [m0] * E
+        self.commands = np.zeros((E, 3))
+        self.docking = np.zeros(E)
+        self.dock_enabled = np.zeros(E, bool)
+        self.dock_timer = np.zeros(E)
+        self.cmd_timer = np.zeros(E)
+        self.actions = np.zeros((E, 12))
+        self.last_actions = np.zeros((E, 12))
+        self.last_actions2 = np.zeros((E, 12))
+        self.target_sdk = np.tile(M.DEFAULT_POSE_SDK, (E, 1))
+        self.delay = np.zeros(E, dtype=np.int64)
+        self.history = np.zeros((E, self.num_obs))
+        self.ep_len = np.zeros(E, dtype=np.int64)
+        self.air_time = np.zeros((E, 4))
+        self.last_contact = np.zeros((E, 4), bool)
+        self.dq_prev = np.zeros((E, 12))
+        self.force = np.zeros((E, 3))
+        self.push_timer = np.zeros(E)
+        self.level = np.zeros(E, dtype=np.int64)
+        self.col = self.rng.integers(0, len(self.terrain.columns), E)
+        self.origin = np.zeros((E, 2))
+        self.cmd_dist = np.zeros(E)
+        self.dock_time = np.zeros(E)
+        self.dock_tilt = np.zeros(E)
+        self.cmd_progress = 0.0
+        self.terrain_unlocked = False
+        self.max_level = 0
+        self.ep_sums: dict[str, np.ndarray] = {}
+        self.episode_log: dict[str, list] = {}
+        self.kp = self.minfo["kp"]
+        self.kd = self.minfo["kd"]
+        self._key_qpos = m0.key_qpos[0].copy()
+        self.reset_idx(np.arange(E))
+        self.ep_len[:] = self.rng.integers(0, self.max_ep, E)  # spread the resets in time
+        self._compute_obs(np.ones(E, bool), fresh=np.arange(E))
+
+    # ------------------------------------------------------------------ commands / docking
+    def _ranges(self):
+        p = self.cmd_progress
+        c = self.cfg
+        lerp = lambda a, b: a + p * (b - a)  # noqa: E731
+        return ((lerp(c.vx_start[0], c.vx_full[0]), lerp(c.vx_start[1], c.vx_full[1])),
+                lerp(c.vy_start, c.vy_full), lerp(c.wz_start, c.wz_full))
+
+    def _resample_commands(self, ids):
+        if len(ids) == 0:
+            return
+        n = len(ids)
+        c = self.cfg
+        (vx0, vx1), vy, wz = self._ranges()
+        cmd = np.stack([self.rng.uniform(vx0, vx1, n), self.rng.uniform(-vy, vy, n),
+                        self.rng.uniform(-wz, wz, n)], 1)
+        dock = self.docking[ids] > 0.5
+        if dock.any():
+            k = int(dock.sum())
+            cmd[dock] = np.stack([self.rng.uniform(*c.dock_vx, k), self.rng.uniform(-c.dock_vy, c.dock_vy, k),
+                                  self.rng.uniform(-c.dock_wz, c.dock_wz, k)], 1)
+        small = np.linalg.norm(cmd[:, :2], axis=1) < 0.1
+        cmd[small, :2] = 0.0
+        stand = self.rng.random(n) < c.stand_prob
+        cmd[stand] = 0.0
+        self.commands[ids] = cmd
+        self.cmd_timer[ids] = c.command_resample_s
+
+    def _update_docking(self):
+        c = self.cfg
+        self.dock_timer -= self.dt
+        flip = np.nonzero(self.dock_enabled & (self.dock_timer <= 0))[0]
+        if len(flip):
+            self.docking[flip] = 1.0 - self.docking[flip]
+            on = self.docking[flip] > 0.5
+            self.dock_timer[flip] = np.where(on, self.rng.uniform(*c.dock_on_s, len(flip)),
+                                             self.rng.uniform(*c.dock_off_s, len(flip)))
+        self.cmd_timer -= self.dt
+        resample = np.union1d(flip, np.nonzero(self.cmd_timer <= 0)[0]).astype(np.int64)
+        self._resample_commands(resample)
+
+    # ------------------------------------------------------------------ reset
+    def reset_idx(self, ids):
+        if len(ids) == 0:
+            return
+        c = self.cfg
+        n = len(ids)
+        self._curriculum(ids)
+        self.model_idx[ids] = self.rng.integers(0, len(self.models), n)
+        for i in ids:
+            self.model_list[i] = self.models[self.model_idx[i]]
+        cx, cy = self.terrain.tile_centre(self.level[ids], self.col[ids])
+        if c.terrain == "flat":
+            cx = self.rng.uniform(-2, 2, n) + self.hmap.x0 + self.hmap.size_x / 2
+            cy = self.rng.uniform(-2, 2, n) + self.hmap.y0 + self.hmap.size_y / 2
+        else:
+            cx = cx + self.rng.uniform(-0.8, 0.8, n)
+            cy = cy + self.rng.uniform(-0.8, 0.8, n)
+        self.origin[ids] = np.stack([cx, cy], 1)
+        qpos = np.tile(self._key_qpos, (n, 1))
+        qpos[:, 0] = cx
+        qpos[:, 1] = cy
+        qpos[:, 2] = self.hmap.height_at(cx, cy) + 0.40
+        yaw = self.rng.uniform(-np.pi, np.pi, n)
+        qpos[:, 3] = np.cos(yaw / 2)
+        qpos[:, 4:6] = 0.0
+        qpos[:, 6] = np.sin(yaw / 2)
+        qvel = np.zeros((n, 18))
+        perturb = self.rng.random(n) >= c.default_start_prob
+        k = int(perturb.sum())
+        if k:
+            qpos[perturb, 7:] = M.DEFAULT_POSE_SDK + self.rng.uniform(-0.15, 0.15, (k, 12))
+            qpos[perturb, 7:] = np.clip(qpos[perturb, 7:], self.q_lim[:, 0], self.q_lim[:, 1])
+            qvel[perturb, :6] = self.rng.uniform(-0.3, 0.3, (k, 6))
+            qvel[perturb, 6:] = self.rng.uniform(-1.0, 1.0, (k, 12))
+        st = np.zeros((n, self.nstate))
+        st[:, 1:20] = qpos          # FULLPHYSICS: time, qpos, qvel, act(0), ...
+        st[:, 20:38] = qvel
+        self.state[ids] = st
+        self.actions[ids] = 0.0
+        self.last_actions[ids] = 0.0
+        self.last_actions2[ids] = 0.0
+        self.target_sdk[ids] = M.DEFAULT_POSE_SDK
+        self.delay[ids] = self.rng.integers(0, c.max_delay_steps + 1, n)
+        self.history[ids] = 0.0
+        self.ep_len[ids] = 0
+        self.air_time[ids] = 0.0
+        self.last_contact[ids] = True
+        self.dq_prev[ids] = qvel[:, 6:]
+        self.force[ids] = 0.0
+        self.push_timer[ids] = self.rng.uniform(0.3, 1.0, n) * c.push_interval_s
+        self.cmd_dist[ids] = 0.0
+        self.dock_time[ids] = 0.0
+        self.dock_tilt[ids] = 0.0
+        self.dock_enabled[ids] = self.rng.random(n) < c.dock_episode_prob
+        self.docking[ids] = (self.dock_enabled[ids] & (self.rng.random(n) < 0.3)).astype(float)
+        on = self.docking[ids] > 0.5
+        self.dock_timer[ids] = np.where(on, self.rng.uniform(*c.dock_on_s, n), self.rng.uniform(*c.dock_off_s, n))
+        self._resample_commands(np.asarray(ids))
+
+    def _curriculum(self, ids):
+        """Terrain levels (D-conditioned) at the end of an episode; the very first reset only places."""
+        if self.cfg.terrain == "flat" or not hasattr(self, "_started"):
+            self._started = True
+            return
+        dist = np.linalg.norm(self._base_xy()[ids] - self.origin[ids], axis=1)
+        up = (dist > T.TILE / 2) & (dist > 0.5 * self.cmd_dist[ids])
+        # a docking episode only moves up if it held the torso level while docking
+        docked = self.dock_time[ids] > 1.0
+        tilt = self.dock_tilt[ids] / np.maximum(self.dock_time[ids], 1e-6)
+        up &= ~docked | (tilt < 0.0025)
+        down = (dist < 0.4 * self.cmd_dist[ids]) & ~up
+        lv = self.level[ids] + up.astype(int) - down.astype(int)
+        if self.terrain_unlocked:
+            self.max_level = self.terrain.levels - 1
+        top = lv > self.max_level
+        lv = np.clip(lv, 0, self.max_level)
+        if self.max_level > 0:  # solved the hardest level: a random level (legged_gym)
+            lv[top] = self.rng.integers(0, self.max_level + 1, int(top.sum()))
+        self.level[ids] = lv
+
+    # ------------------------------------------------------------------ physics
+    def _base_xy(self):
+        return self.state[:, 1:3]
+
+    def step(self, actions: np.ndarray):
+        c = self.cfg
+        E = self.num_envs
+        a = np.clip(np.asarray(actions, dtype=float), -O.CLIP_ACTIONS, O.CLIP_ACTIONS)
+        self.last_actions2[:] = self.last_actions
+        self.last_actions[:] = self.actions
+        self.actions[:] = a
+        tgt = (O.DEFAULT_POSE_POLICY + 0.5 * a)[:, M.POLICY_TO_SDK]
+        tgt = np.clip(tgt, self.q_lim[:, 0], self.q_lim[:, 1])
+        nu = 12
+        for k in range(M.DECIMATION):
+            late = self.delay > k
+            self.ctrl[:, k, :nu] = np.where(late[:, None], self.target_sdk, tgt)
+        self.target_sdk[:] = tgt
+        # disturbance force on the trunk (world frame, through the free joint's linear dofs)
+        self.ctrl[:, :, nu:] = 0.0
+        self.ctrl[:, :, nu:nu + 3] = self.force[:, None, :]
+        rollout.rollout(self.model_list, self.datas, self.state, self.ctrl,
+                        control_spec=self.control_spec, skip_checks=True, nstep=M.DECIMATION,
+                        state=self.out_state, sensordata=self.out_sens, persistent_pool=True)
+        self.state[:] = self.out_state[:, -1]
+        self.ep_len += 1
+        # pushes and disturbance resampling
+        self.push_timer -= self.dt
+        push = np.nonzero(self.push_timer <= 0)[0]
+        if len(push):
+            self.state[push, 20:22] += self.rng.uniform(-c.push_vel, c.push_vel, (len(push), 2))
+            self.push_timer[push] = c.push_interval_s
+        if c.force_max > 0:
+            fr = (self.ep_len % c.force_interval_steps) == 0
+            self.force[fr] = self.rng.uniform(-c.force_max, c.force_max, (int(fr.sum()), 3))
+        q = self._quantities()
+        rew, terms = self._rewards(q)
+        done, timeout = self._terminations(q)
+        fell = done & ~timeout
+        terms["termination"] = self.cfg.rewards.termination * fell
+        rew = rew + terms["termination"]
+        for k, v in terms.items():
+            self.ep_sums.setdefault(k, np.zeros(E))
+            self.ep_sums[k] += v
+        # D schedule and docking statistics
+        d1 = self.docking > 0.5
+        self.dock_time[d1] += self.dt
+        self.dock_tilt[d1] += (q["grav"][d1, 0] ** 2 + q["grav"][d1, 1] ** 2) * self.dt
+        self.cmd_dist += np.linalg.norm(self.commands[:, :2], axis=1) * self.dt
+        self._update_docking()
+        # the estimator's targets: the next step's clean observation and body velocity
+        next_clean = q["clean_obs"]
+        next_vel = q["vel_b"] * O.LIN_VEL_SCALE
+        ids = np.nonzero(done)[0]
+        info = {"timeout": timeout.copy(), "next_clean_obs": next_clean, "next_vel": next_vel}
+        if len(ids):
+            self._log_episodes(ids)
+            self.reset_idx(ids)
+        fresh_mask = np.zeros(E, bool)
+        fresh_mask[ids] = True
+        self._compute_obs(fresh_mask, q=q)
+        self.dq_prev[:] = self.state[:, 26:38]
+        return self.history, self.critic_obs, rew, done, info
+
+    def _quantities(self, ids=None):
+        s = self.state
+        qpos = s[:, 1:20]
+        qvel = s[:, 20:38]
+        quat = qpos[:, 3:7]
+        sens_last = self.out_sens[:, -1]
+        lay = self.layout
+        out = {"qpos": qpos, "qvel": qvel, "quat": quat}
+        out["grav"] = O.projected_gravity(quat)
+        out["vel_b"] = O.quat_rotate_inverse(quat, qvel[:, 0:3])
+        out["omega_b"] = qvel[:, 3:6]
+        out["q"] = qpos[:, 7:]
+        out["dq"] = qvel[:, 6:]
+        touch0 = lay.adr["FR_touch"]
+        out["contact"] = (self.out_sens[:, :, touch0:touch0 + 4] > 1.0).any(1)  # SDK leg order
+        fp0 = lay.adr["FR_foot_pos"]
+        fv0 = lay.adr["FR_foot_vel"]
+        out["foot_pos"] = sens_last[:, fp0:fp0 + 12].reshape(-1, 4, 3)
+        out["foot_vel"] = sens_last[:, fv0:fv0 + 12].reshape(-1, 4, 3)
+        leg_touch = np.stack([self.out_sens[:, :, lay.adr[f"{l}_{p}_touch"]]
+                              for l in M.SDK_LEGS for p in ("thigh", "calf")], -1)
+        out["leg_contact"] = (leg_touch > 1.0).any(1).sum(1)
+        out["trunk_contact"] = (self.out_sens[:, :, lay.adr["trunk_touch"]] > 1.0).any(1)
+        out["ground_h"] = self.hmap.height_at(qpos[:, 0], qpos[:, 1])
+        out["clean_obs"] = O.one_step(self.commands, out["omega_b"], quat, out["q"], out["dq"],
+                                      self.actions, self.docking)
+        return out
+
+    def _rewards(self, q):
+        w = self.cfg.rewards
+        c = self.cfg
+        dt = self.dt
+        t = {}
+        cmd = self.commands
+        lin_err = np.sum((cmd[:, :2] - q["vel_b"][:, :2]) ** 2, 1)
+        t["tracking_lin_vel"] = w.tracking_lin_vel * np.exp(-lin_err / c.tracking_sigma)
+        yaw_err = (cmd[:, 2] - q["omega_b"][:, 2]) ** 2
+        t["tracking_ang_vel"] = w.tracking_ang_vel * np.exp(-yaw_err / c.tracking_sigma)
+        t["lin_vel_z"] = w.lin_vel_z * q["vel_b"][:, 2] ** 2
+        g = q["grav"]
+        d = self.docking
+        alpha = np.where(d > 0.5, w.ha_alpha1, w.ha_alpha0)
+        beta = np.where(d > 0.5, w.ha_beta1, w.ha_beta0)
+        t["r_ha"] = -(alpha * np.maximum(g[:, 0] ** 2 + g[:, 1] ** 2 - w.ha_delta, 0.0)
+                      + beta * (q["omega_b"][:, 0] ** 2 + q["omega_b"][:, 1] ** 2))
+        t["dof_acc"] = w.dof_acc * np.sum(((q["dq"] - self.dq_prev) / dt) ** 2, 1)
+        kp = self.kp[self.model_idx]
+        kd = self.kd[self.model_idx]
+        tau = np.clip(kp * (self.target_sdk - q["q"]) - kd * q["dq"], -self.tau_limit, self.tau_limit)
+        t["joint_power"] = w.joint_power * np.sum(np.abs(tau * q["dq"]), 1)
+        # base height above the terrain under the feet (mean of foot heights and the base column)
+        h_ref = self.hmap.height_at(q["foot_pos"][..., 0], q["foot_pos"][..., 1]).mean(1)
+        height = q["qpos"][:, 2] - h_ref
+        self._height = height
+        t["base_height"] = w.base_height * (height - c.base_height_target) ** 2
+        t["action_rate"] = w.action_rate * np.sum((self.actions - self.last_actions) ** 2, 1)
+        t["smoothness"] = w.smoothness * np.sum(
+            (self.actions - 2 * self.last_actions + self.last_actions2) ** 2, 1)
+        rel = q["foot_pos"] - q["qpos"][:, None, 0:3]
+        rel_b = O.quat_rotate_inverse(np.repeat(q["quat"][:, None, :], 4, 1), rel)
+        fv_xy = np.linalg.norm(q["foot_vel"][..., :2], axis=-1)
+        t["foot_clearance"] = w.foot_clearance * np.sum((rel_b[..., 2] + 0.20) ** 2 * np.sqrt(fv_xy), 1)
+        t["collision"] = w.collision * q["leg_contact"]
+        qj = q["q"]
+        t["dof_pos_limits"] = w.dof_pos_limits * np.sum(
+            np.clip(self.soft_lo - qj, 0, None) + np.clip(qj - self.soft_hi, 0, None), 1)
+        contact = q["contact"]
+        filt = contact | self.last_contact
+        first = (self.air_time > 0) & filt
+        self.air_time += dt
+        moving = (np.linalg.norm(cmd[:, :2], axis=1) > 0.05) | (np.abs(cmd[:, 2]) > 0.1)
+        t["feet_air_time"] = w.feet_air_time * np.sum((self.air_time - c.air_time_target) * first, 1) * moving
+        self.air_time *= ~filt
+        self.last_contact = contact
+        # trot: one diagonal pair (SDK order FR 0, FL 1, RR 2, RL 3) in stance, the other in swing
+        trot = (contact[:, 0] == contact[:, 3]) & (contact[:, 1] == contact[:, 2]) & (contact[:, 0] != contact[:, 1])
+        t["diagonal_sync"] = w.diagonal_sync * trot * moving
+        t["hip_pos"] = w.hip_pos * np.sum(qj[:, [0, 3, 6, 9]] ** 2, 1)
+        t["stand_still"] = w.stand_still * np.sum(np.abs(qj - M.DEFAULT_POSE_SDK), 1) * ~moving
+        t = {k: v * dt for k, v in t.items()}
+        self._lin_err = lin_err
+        return sum(t.values()), t
+
+    def _terminations(self, q):
+        timeout = self.ep_len >= self.max_ep
+        fell = q["trunk_contact"] | (q["grav"][:, 2] > -0.5) | (self._height < 0.12)
+        return fell | timeout, timeout & ~fell
+
+    def _log_episodes(self, ids):
+        secs = np.maximum(self.ep_len[ids], 1) * self.dt
+        for k, v in self.ep_sums.items():
+            self.episode_log.setdefault(k, []).append(float(np.mean(v[ids] / secs)))
+            v[ids] = 0.0
+        self.episode_log.setdefault("ep_len_s", []).append(float(np.mean(secs)))
+        self.episode_log.setdefault("terrain_level", []).append(float(np.mean(self.level)))
+
+    def pop_episode_log(self) -> dict:
+        out = {k: float(np.mean(v)) for k, v in self.episode_log.items() if v}
+        self.episode_log = {}
+        return out
+
+    # ------------------------------------------------------------------ observations
+    def _compute_obs(self, fresh_mask, fresh=None, q=None):
+        if q is None or fresh_mask.any():
+            q = self._quantities()
+        E = self.num_envs
+        obs = O.one_step(self.commands, q["omega_b"], q["quat"], q["q"], q["dq"], self.actions,
+                         self.docking, self.rng, self.cfg.noise_level)
+        self.history = O.push_history(self.history, obs)
+        clean = O.one_step(self.commands, q["omega_b"], q["quat"], q["q"], q["dq"], self.actions,
+                           self.docking)
+        yaw = 2 * np.arctan2(q["quat"][:, 3], q["quat"][:, 0])
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        px = q["qpos"][:, None, 0] + cy[:, None] * self.hpts[None, :, 0] - sy[:, None] * self.hpts[None, :, 1]
+        py = q["qpos"][:, None, 1] + sy[:, None] * self.hpts[None, :, 0] + cy[:, None] * self.hpts[None, :, 1]
+        hs = np.clip(q["qpos"][:, 2:3] - 0.5 - self.hmap.height_at(px, py), -1, 1) * 5.0
+        mi = self.model_idx
+        self.critic_obs = np.concatenate([
+            clean, q["vel_b"] * O.LIN_VEL_SCALE, self.force / self.cfg.force_max if self.cfg.force_max else self.force,
+            hs, self.minfo["friction"][mi, None], self.minfo["payload"][mi, None]], 1)
+        if self.critic_obs.shape[1] != self.num_critic_obs:
+            raise AssertionError("critic observation size")
+        del E
+
+    def observations(self):
+        return self.history, self.critic_obs

@@ -1,0 +1,213 @@
+"""Terrain for training and evaluation: a height map (numpy, metres) that becomes a MuJoCo hfield.
+
+The training map is a grid of 8 m tiles: rows are difficulty levels (row 0 is flat ground for
+every column), columns are terrain types in HIMLoco's proportions (smooth slope, rough slope,
+stairs up, stairs down, discrete obstacles). The same array answers height queries for the
+privileged critic observation and the rewards, so no ray casting is needed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+TILE = 8.0          # m, one curriculum tile
+BORDER = 4.0        # m of flat ground around the map
+RES = 0.1           # m per height sample (hfield collisions cost ~4x more at 0.05)
+PLATFORM = 2.0      # m, flat square at the centre of sloped and stair tiles
+STEP_WIDTH = 0.30   # m
+
+# column types, HIMLoco's proportions over 10 columns
+TYPES_10 = ["slope", "rough_slope", "rough_slope", "stairs_up", "stairs_up", "stairs_up",
+            "stairs_down", "stairs_down", "stairs_down", "discrete"]
+
+
+@dataclass
+class HeightMap:
+    """heights[iy, ix] at world (x0 + ix * res, y0 + iy * res)."""
+
+    heights: np.ndarray
+    x0: float
+    y0: float
+    res: float
+
+    @property
+    def size_x(self) -> float:
+        return (self.heights.shape[1] - 1) * self.res
+
+    @property
+    def size_y(self) -> float:
+        return (self.heights.shape[0] - 1) * self.res
+
+    def height_at(self, x, y) -> np.ndarray:
+        """Bilinear terrain height at world points (any shape); clamped at the map's edge."""
+        h = self.heights
+        fx = np.clip((np.asarray(x) - self.x0) / self.res, 0.0, h.shape[1] - 1.001)
+        fy = np.clip((np.asarray(y) - self.y0) / self.res, 0.0, h.shape[0] - 1.001)
+        ix = fx.astype(np.int64)
+        iy = fy.astype(np.int64)
+        tx = fx - ix
+        ty = fy - iy
+        h00 = h[iy, ix]
+        h01 = h[iy, ix + 1]
+        h10 = h[iy + 1, ix]
+        h11 = h[iy + 1, ix + 1]
+        return (h00 * (1 - tx) + h01 * tx) * (1 - ty) + (h10 * (1 - tx) + h11 * tx) * ty
+
+
+def _tile_coords(n: int):
+    c = (np.arange(n) + 0.5) * RES - TILE / 2.0  # sample centres relative to the tile centre
+    return np.meshgrid(c, c, indexing="xy")
+
+
+def pyramid_slope(slope: float, n: int) -> np.ndarray:
+    """Centre platform at height slope * (distance to border); positive slope = a hill."""
+    xx, yy = _tile_coords(n)
+    r = np.maximum(np.abs(xx), np.abs(yy))
+    d = np.clip(TILE / 2.0 - r, 0.0, TILE / 2.0 - PLATFORM / 2.0)
+    return slope * d
+
+
+def pyramid_stairs(step: float, n: int) -> np.ndarray:
+    """Concentric steps rising (step > 0) or falling (step < 0) towards a centre platform."""
+    xx, yy = _tile_coords(n)
+    r = np.maximum(np.abs(xx), np.abs(yy))
+    d = np.clip(TILE / 2.0 - r, 0.0, TILE / 2.0 - PLATFORM / 2.0)
+    k = np.floor(d / STEP_WIDTH)
+    return step * k
+
+
+def rough(amplitude: float, n: int, rng) -> np.ndarray:
+    """Uniform noise on a 0.1 m grid, bilinearly refined to the sample resolution."""
+    if amplitude <= 0.0:
+        return np.zeros((n, n))
+    m = n // 2 + 2
+    coarse = rng.uniform(-amplitude, amplitude, (m, m))
+    idx = np.arange(n) / 2.0
+    i0 = idx.astype(int)
+    t = idx - i0
+    rows = coarse[i0] * (1 - t)[:, None] + coarse[i0 + 1] * t[:, None]
+    return rows[:, i0] * (1 - t)[None, :] + rows[:, i0 + 1] * t[None, :]
+
+
+def discrete(height: float, n: int, rng, count: int = 40) -> np.ndarray:
+    h = np.zeros((n, n))
+    if height <= 0.0:
+        return h
+    for _ in range(count):
+        w = rng.integers(int(0.4 / RES), int(1.2 / RES) + 1, 2)
+        ix, iy = rng.integers(0, n - w.max(), 2)
+        h[iy:iy + w[1], ix:ix + w[0]] = rng.uniform(-height, height)
+    c = n // 2
+    p = int(PLATFORM / 2 / RES)
+    h[c - p:c + p, c - p:c + p] = 0.0
+    return h
+
+
+def tile(kind: str, difficulty: float, n: int, rng) -> np.ndarray:
+    """One tile at difficulty in [0, 1]; difficulty 0 is flat ground for every kind."""
+    d = float(difficulty)
+    slope = 0.6 * d            # rise per metre (0.6 = 31 degrees)
+    step = 0.20 * d            # m
+    if kind == "slope":
+        return pyramid_slope(slope if rng.random() < 0.5 else -slope, n)
+    if kind == "rough_slope":
+        return pyramid_slope(slope if rng.random() < 0.5 else -slope, n) + rough(0.05 * d, n, rng)
+    if kind == "stairs_up":
+        return pyramid_stairs(-step, n)   # the robot starts on the low centre and climbs out
+    if kind == "stairs_down":
+        return pyramid_stairs(step, n)    # the robot starts on the high centre and descends
+    if kind == "discrete":
+        return discrete(0.05 + 0.15 * d if d > 0 else 0.0, n, rng)
+    if kind == "flat":
+        return np.zeros((n, n))
+    raise ValueError(f"unknown terrain kind {kind!r}")
+
+
+@dataclass
+class TrainingTerrain:
+    hmap: HeightMap
+    levels: int
+    columns: list[str]
+
+    def tile_centre(self, level, col):
+        """World (x, y) of the centre of tile (level, col); arrays allowed."""
+        return (np.asarray(level) * TILE + TILE / 2.0, np.asarray(col) * TILE + TILE / 2.0)
+
+
+def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: int = 0,
+                     flat: bool = False) -> TrainingTerrain:
+    """levels x len(columns) tiles of TILE m, x = level direction, y = column direction, with a
+    flat border. Row (level) 0 is flat. flat=True gives one flat map of the same size."""
+    columns = list(columns or TYPES_10)
+    rng = np.random.default_rng(seed)
+    n = int(round(TILE / RES))
+    nb = int(round(BORDER / RES))
+    ny = len(columns) * n + 2 * nb + 1
+    nx = levels * n + 2 * nb + 1
+    h = np.zeros((ny, nx))
+    if not flat:
+        for lv in range(levels):
+            d = lv / max(levels - 1, 1)
+            for ci, kind in enumerate(columns):
+                h[nb + ci * n: nb + (ci + 1) * n, nb + lv * n: nb + (lv + 1) * n] = tile(kind, d, n, rng)
+    return TrainingTerrain(HeightMap(h, x0=-BORDER, y0=-BORDER, res=RES), levels, columns)
+
+
+# ----------------------------------------------------------------------------- evaluation tracks
+
+def track(kind: str, levels: int = 10, level_len: float = 8.0, width: float = 4.0,
+          lead_in: float = 3.0) -> tuple[HeightMap, float]:
+    """The paper's Table I track along +x starting at x = 0 (after a flat lead-in).
+
+    stairs: per level 4 m of steps up and 4 m down, step height 0.10 m + 0.01 m per level;
+    slopes: per level 4 m up and 4 m down at 0.15 rad + 0.05 rad per level.
+    Returns the height map and the x where the track begins.
+    """
+    nx = int(round((lead_in + levels * level_len + 4.0) / RES)) + 1
+    ny = int(round(width / RES)) + 1
+    x = np.arange(nx) * RES - lead_in
+    h1 = np.zeros(nx)
+    half = level_len / 2.0
+    for lv in range(levels):
+        xs = lv * level_len
+        local = x - xs
+        m_up = (local >= 0) & (local < half)
+        m_dn = (local >= half) & (local < level_len)
+        if kind == "stairs":
+            sh = 0.10 + 0.01 * lv
+            nsteps = int(half / 2 / STEP_WIDTH)     # climb for 2 m, platform, then descend
+            up = np.minimum(np.floor(local / STEP_WIDTH) + 1, nsteps) * sh
+            dn = np.minimum(np.floor((level_len - local) / STEP_WIDTH) + 1, nsteps) * sh
+            h1[m_up] = up[m_up]
+            h1[m_dn] = dn[m_dn]
+        elif kind == "slopes":
+            ang = 0.15 + 0.05 * lv
+            t = np.tan(ang)
+            peak = min(half * t, 1.5)   # cap the hill; steep levels get a plateau
+            up = np.minimum(local * t, peak)
+            dn = np.minimum((level_len - local) * t, peak)
+            h1[m_up] = up[m_up]
+            h1[m_dn] = dn[m_dn]
+        else:
+            raise ValueError(kind)
+    h = np.repeat(h1[None, :], ny, axis=0)
+    return HeightMap(h, x0=-lead_in, y0=-width / 2.0, res=RES), 0.0
+
+
+def fig5_terrain(kind: str) -> HeightMap:
+    """Flat ground, then from x = 1.5 m: 'stairs' (0.12 m up-steps), 'slope' (15 degrees) or 'flat'."""
+    nx = int(round(14.0 / RES)) + 1
+    ny = int(round(4.0 / RES)) + 1
+    x = np.arange(nx) * RES - 2.0
+    local = np.clip(x - 1.5, 0.0, None)
+    if kind == "stairs":
+        h1 = np.where(x >= 1.5, (np.floor(local / STEP_WIDTH) + 1) * 0.12, 0.0)
+    elif kind == "slope":
+        h1 = local * np.tan(np.radians(15.0))
+    elif kind == "flat":
+        h1 = np.zeros(nx)
+    else:
+        raise ValueError(kind)
+    return HeightMap(np.repeat(h1[None, :], ny, axis=0), x0=-2.0, y0=-2.0, res=RES)

@@ -1,0 +1,166 @@
+"""Fast checks of the trainer: observation builder against tools/obs_reference.py, the simulated
+observation against the model's IMU sensors, the PD servo conversion, a two-iteration training
+smoke run with resume, and a real torch checkpoint through tools/export_onnx.py."""
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+import export_onnx
+import himha_net
+import obs_reference as R
+from tools.train import model as M
+from tools.train import obs as O
+from tools.train import terrain as T
+from tools.train.env import AliengoEnv, EnvConfig
+from tools.train.nets import HIMActorCritic
+from tools.train.train import PPOConfig, Runner
+
+
+def _random_signals(rng, n):
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return dict(quat=q, gyro=rng.normal(0, 1, (n, 3)), q_sdk=M.DEFAULT_POSE_SDK + rng.normal(0, 0.3, (n, 12)),
+                dq_sdk=rng.normal(0, 5, (n, 12)), cmd=rng.uniform(-1, 1, (n, 3)),
+                last=rng.normal(0, 1, (n, 12)) * np.where(rng.random((n, 1)) < 0.2, 300, 1),
+                dock=(rng.random(n) < 0.5).astype(float))
+
+
+def test_one_step_matches_reference():
+    rng = np.random.default_rng(3)
+    s = _random_signals(rng, 64)
+    s["dq_sdk"][0, 2] = 4000.0  # clipped at 100 after scaling
+    got = O.one_step(s["cmd"], s["gyro"], s["quat"], s["q_sdk"], s["dq_sdk"], s["last"], s["dock"])
+    for i in range(64):
+        want = R.one_step_obs(s["quat"][i], s["gyro"][i], s["q_sdk"][i], s["dq_sdk"][i], s["cmd"][i],
+                              s["dock"][i], s["last"][i], 46)
+        np.testing.assert_allclose(got[i], want, atol=1e-12)
+    assert got[0, 21 + 5] == 100.0  # SDK joint 2 (FR calf) is policy joint 5
+
+
+def test_history_newest_first_matches_reference():
+    rng = np.random.default_rng(4)
+    ref = R.History(46, 6, "zeros")
+    hist = np.zeros((1, 276))
+    for _ in range(9):
+        o = rng.normal(size=(1, 46))
+        hist = O.push_history(hist, o)
+        np.testing.assert_array_equal(hist[0], ref.push(o[0]))
+
+
+def test_gravity_convention():
+    th = 0.3  # nose down: rotation +th about body y
+    q = np.array([[np.cos(th / 2), 0, np.sin(th / 2), 0]])
+    np.testing.assert_allclose(O.projected_gravity(q)[0], [np.sin(th), 0, -np.cos(th)], atol=1e-12)
+    v = np.array([[1.0, 2.0, 3.0]])
+    np.testing.assert_allclose(O.quat_rotate(q, O.quat_rotate_inverse(q, v)), v, atol=1e-12)
+    np.testing.assert_allclose(O.quat_rotate_inverse(q, v)[0], R.rotation_matrix(q[0]).T @ v[0], atol=1e-12)
+
+
+def _small_env(terrain="flat", n=4, **kw):
+    cfg = EnvConfig(num_envs=n, num_models=2, terrain=terrain, levels=2, columns=["slope", "stairs_up"], **kw)
+    return AliengoEnv(cfg, seed=0, nthread=1)
+
+
+def test_simulated_observation_is_the_deployment_observation():
+    """The env's observation equals the contract's observation of the model's own IMU sensors
+    (imu_quat, imu_gyro) and joint states, as the plant would report them."""
+    env = _small_env(noise_level=0.0)
+    rng = np.random.default_rng(0)
+    m = env.models[0]
+    d = mujoco.MjData(m)
+    for _ in range(5):
+        a = rng.normal(0, 0.5, (env.num_envs, 12))
+        hist, *_ = env.step(a)
+    lay = env.layout
+    for i in range(env.num_envs):
+        mujoco.mj_setState(m, d, env.state[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        mujoco.mj_forward(m, d)
+        quat = d.sensordata[lay.sl("imu_quat", 4)]
+        gyro = d.sensordata[lay.sl("imu_gyro", 3)]
+        want = R.one_step_obs(quat, gyro, d.qpos[7:], d.qvel[6:], env.commands[i], env.docking[i],
+                              env.actions[i], 46)
+        np.testing.assert_allclose(hist[i, :46], want, atol=1e-9)
+
+
+def test_pd_servo_is_the_clamped_pd_law():
+    models, _ = M.build_models(None, 1, np.random.default_rng(0), None)
+    m = models[0]
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    rng = np.random.default_rng(1)
+    d.qpos[7:] += rng.normal(0, 0.4, 12)
+    d.qvel[6:] = rng.normal(0, 6, 12)
+    d.ctrl[:] = M.DEFAULT_POSE_SDK + rng.normal(0, 1.0, 12)
+    mujoco.mj_forward(m, d)
+    lim = np.array([35.278, 35.278, 44.4] * 4)
+    want = np.clip(40.0 * (d.ctrl - d.qpos[7:]) - 2.0 * d.qvel[6:], -lim, lim)
+    np.testing.assert_allclose(d.actuator_force, want, atol=1e-9)
+    assert (np.abs(want) >= lim - 1e-9).any()  # the clamp is exercised
+
+
+def test_heightmap_matches_hfield():
+    tt = T.training_terrain(levels=2, columns=["slope", "stairs_up"], seed=0)
+    tt.hmap.heights[:] = T.training_terrain(levels=2, columns=["slope", "stairs_up"], seed=0).hmap.heights
+    models, _ = M.build_models(tt.hmap, 1, np.random.default_rng(0), None)
+    m = models[0]
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(2)
+    gid = np.zeros(1, np.int32)
+    for _ in range(30):
+        x = rng.uniform(-3, 16 + 3)
+        y = rng.uniform(-3, 16 + 3)
+        dist = mujoco.mj_ray(m, d, np.array([x, y, 5.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
+        assert abs((5.0 - dist) - tt.hmap.height_at(x, y)) < 0.03
+
+
+@pytest.mark.parametrize("terrain", ["flat", "curriculum"])
+def test_training_smoke_and_resume(tmp_path, terrain):
+    env = _small_env(terrain)
+    cfg = PPOConfig(steps_per_env=8, save_every=0)
+    runner = Runner(env, cfg, tmp_path)
+    runner.learn(2, tmp_path / "log.jsonl", quiet=True)
+    assert runner.iter == 2
+    ck = runner.save()
+    assert ck.name == "model_2.pt"
+    lines = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["iter"] for r in lines] == [1, 2]
+    assert all(np.isfinite(r["value_loss"]) and np.isfinite(r["est_vel_loss"]) for r in lines)
+    before = {k: v.clone() for k, v in runner.net.state_dict().items()}
+    r2 = Runner(_small_env(terrain), cfg, tmp_path)
+    r2.load(ck)
+    assert r2.iter == 2 and r2.total_steps == 2 * 8 * 4
+    for k, v in r2.net.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    r2.learn(1, None, quiet=True)
+    assert r2.iter == 3
+
+
+def test_checkpoint_layout_and_export(tmp_path):
+    env = _small_env()
+    runner = Runner(env, PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    runner.learn(1, None, quiet=True)
+    ck = runner.save(tmp_path / "model_1.pt")
+    sd = torch.load(ck, weights_only=True)["model_state_dict"]
+    assert list(sd)[0] == "std"
+    for k in himha_net.param_names() + ["estimator.target.0.weight", "estimator.proto.weight", "critic.0.weight"]:
+        assert k in sd, k
+    assert sd["estimator.proto.weight"].shape == (32, 16)
+    out = tmp_path / "p.onnx"
+    _, meta = export_onnx.export(ck, out)
+    assert meta["variant"] == "himha" and meta["obs_dim"] == 46 and meta["history_len"] == 6
+    net: HIMActorCritic = runner.net
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x = rng.normal(0, 0.7, 276).astype(np.float32)
+        with torch.no_grad():
+            xt = torch.from_numpy(x)[None]
+            a_ref = net.act_mean(xt)[0].numpy()
+            v_ref = net.estimator(xt)[0][0].numpy()
+        a, v = himha_net.run_onnxruntime(out, x)
+        np.testing.assert_allclose(a, a_ref, atol=2e-5)
+        np.testing.assert_allclose(v, v_ref, atol=2e-5)
