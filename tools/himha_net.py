@@ -7,7 +7,8 @@ The network (see the policy contract in policies/README.md):
               z   = out[3:19] / max(||out[3:19]||_2, 1e-12)
     actor:    input = concat(obs_history[0:N], vel, z)      (obs_history is newest first)
               Linear(N+19, 512) ELU Linear(512, 256) ELU Linear(256, 128) ELU Linear(128, 12)
-              no output activation
+              no output activation; the three hidden widths (HIMLoco's 512, 256, 128) are read
+              from the parameters, so a smaller actor exports too
 
 Parameters use the names of a HIMLoco state dict, torch Linear layout (weight [out, in]):
 ``actor.{0,2,4,6}.{weight,bias}`` and ``estimator.encoder.{0,2,4}.{weight,bias}``.
@@ -61,10 +62,12 @@ def param_names() -> list[str]:
     return names
 
 
-def expected_shapes(obs_dim: int, history_len: int) -> dict[str, tuple[int, ...]]:
-    """Shape of every parameter for a network with one-step size N and history length H."""
+def expected_shapes(obs_dim: int, history_len: int,
+                    actor_hidden=ACTOR_HIDDEN) -> dict[str, tuple[int, ...]]:
+    """Shape of every parameter for a network with one-step size N, history length H and the
+    actor's three hidden widths (HIMLoco's 512, 256, 128 by default)."""
     enc = [history_len * obs_dim, *ENCODER_HIDDEN, ENCODER_OUT]
-    act = [obs_dim + VEL_DIM + LATENT_DIM, *ACTOR_HIDDEN, NUM_ACTIONS]
+    act = [obs_dim + VEL_DIM + LATENT_DIM, *actor_hidden, NUM_ACTIONS]
     shapes: dict[str, tuple[int, ...]] = {}
     for layers, dims in ((ENCODER_LAYERS, enc), (ACTOR_LAYERS, act)):
         for i, layer in enumerate(layers):
@@ -101,7 +104,14 @@ def infer_dims(params: Mapping[str, np.ndarray]) -> tuple[int, int]:
             f"estimator.encoder.0.weight has {e0[1]} in-features, which is not a multiple of "
             f"N = {obs_dim} (from actor.0.weight in-features {a0[1]} = N + 3 + 16)")
     history_len = e0[1] // obs_dim
-    want = expected_shapes(obs_dim, history_len)
+    # the actor's hidden widths: the out-features of its first three layers (any positive size)
+    actor_hidden = []
+    for layer in ACTOR_LAYERS[:-1]:
+        shape = np.shape(params[f"{layer}.weight"])
+        if len(shape) != 2 or shape[0] <= 0:
+            raise ShapeError(f"{layer}.weight is {tuple(shape)}, expected a 2-D [out, in] matrix")
+        actor_hidden.append(int(shape[0]))
+    want = expected_shapes(obs_dim, history_len, tuple(actor_hidden))
     bad = [f"{k} is {tuple(np.shape(params[k]))}, expected {v}"
            for k, v in want.items() if tuple(np.shape(params[k])) != v]
     if bad:

@@ -40,6 +40,25 @@ def test_infer_dims(n, h):
     assert himha_net.infer_dims(p) == (n, h)
 
 
+def test_smaller_actor_accepted_and_exported(tmp_path):
+    rng = np.random.default_rng(5)
+    p = dict(make_test_policy.make_params(46, 6, 2))
+    dims = [65, 128, 64, 32, 12]
+    for i, layer in enumerate(himha_net.ACTOR_LAYERS):
+        p[f"{layer}.weight"] = (rng.standard_normal((dims[i + 1], dims[i])) / np.sqrt(dims[i])).astype(np.float32)
+        p[f"{layer}.bias"] = np.zeros(dims[i + 1], np.float32)
+    assert himha_net.infer_dims(p) == (46, 6)
+    model = himha_net.build_onnx(p, himha_net.default_metadata(46, 6), 46, 6)
+    x = rng.normal(0, 0.5, 276).astype(np.float32)
+    a_ref, v_ref = himha_net.forward(p, x)
+    a, v = himha_net.run_onnxruntime(model, x)
+    np.testing.assert_allclose(a, a_ref, atol=1e-5)
+    np.testing.assert_allclose(v, v_ref, atol=1e-5)
+    p["actor.4.weight"] = np.zeros((32, 60), np.float32)
+    with pytest.raises(himha_net.ShapeError, match=r"actor.4.weight is \(32, 60\), expected \(32, 64\)"):
+        himha_net.infer_dims(p)
+
+
 def test_infer_dims_refuses_inconsistent_shapes(params46):
     p = dict(params46)
     p["estimator.encoder.0.weight"] = p["estimator.encoder.0.weight"][:, :275]
