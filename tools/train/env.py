@@ -88,11 +88,19 @@ class EnvConfig:
 class AliengoEnv:
     """num_envs Aliengos. step(actions) -> (obs_history, critic_obs, rewards, dones, info)."""
 
-    def __init__(self, cfg: EnvConfig, seed: int = 0, nthread: int = 2):
+    def __init__(self, cfg: EnvConfig, seed: int = 0, nthread: int = 2, hmap: T.HeightMap | None = None,
+                 spawn_xy=None, spawn_yaw=None):
+        """cfg.terrain "custom" takes hmap (evaluation tracks); spawn_xy/spawn_yaw fix the start
+        poses and then commands and D are left to the caller (external_commands)."""
         self.cfg = cfg
         self.rng = np.random.default_rng(seed)
         E = self.num_envs = cfg.num_envs
-        if cfg.terrain == "flat":
+        self.external_commands = spawn_xy is not None
+        self.spawn_xy = None if spawn_xy is None else np.broadcast_to(np.asarray(spawn_xy, float), (E, 2)).copy()
+        self.spawn_yaw = None if spawn_yaw is None else np.broadcast_to(np.asarray(spawn_yaw, float), (E,)).copy()
+        if cfg.terrain == "custom":
+            self.terrain = T.TrainingTerrain(hmap, 1, ["custom"])
+        elif cfg.terrain == "flat":
             self.terrain = T.training_terrain(levels=1, columns=["flat"] * 4, flat=True)
         else:
             self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed)
@@ -191,6 +199,8 @@ class AliengoEnv:
         self.cmd_timer[ids] = c.command_resample_s
 
     def _update_docking(self):
+        if self.external_commands:
+            return
         c = self.cfg
         self.dock_timer -= self.dt
         flip = np.nonzero(self.dock_enabled & (self.dock_timer <= 0))[0]
@@ -214,7 +224,9 @@ class AliengoEnv:
         for i in ids:
             self.model_list[i] = self.models[self.model_idx[i]]
         cx, cy = self.terrain.tile_centre(self.level[ids], self.col[ids])
-        if c.terrain == "flat":
+        if self.spawn_xy is not None:
+            cx, cy = self.spawn_xy[ids, 0].copy(), self.spawn_xy[ids, 1].copy()
+        elif c.terrain == "flat":
             cx = self.rng.uniform(-2, 2, n) + self.hmap.x0 + self.hmap.size_x / 2
             cy = self.rng.uniform(-2, 2, n) + self.hmap.y0 + self.hmap.size_y / 2
         else:
@@ -225,7 +237,7 @@ class AliengoEnv:
         qpos[:, 0] = cx
         qpos[:, 1] = cy
         qpos[:, 2] = self.hmap.height_at(cx, cy) + 0.40
-        yaw = self.rng.uniform(-np.pi, np.pi, n)
+        yaw = self.rng.uniform(-np.pi, np.pi, n) if self.spawn_yaw is None else self.spawn_yaw[ids]
         qpos[:, 3] = np.cos(yaw / 2)
         qpos[:, 4:6] = 0.0
         qpos[:, 6] = np.sin(yaw / 2)
@@ -260,11 +272,12 @@ class AliengoEnv:
         self.docking[ids] = (self.dock_enabled[ids] & (self.rng.random(n) < 0.3)).astype(float)
         on = self.docking[ids] > 0.5
         self.dock_timer[ids] = np.where(on, self.rng.uniform(*c.dock_on_s, n), self.rng.uniform(*c.dock_off_s, n))
-        self._resample_commands(np.asarray(ids))
+        if not self.external_commands:
+            self._resample_commands(np.asarray(ids))
 
     def _curriculum(self, ids):
         """Terrain levels (D-conditioned) at the end of an episode; the very first reset only places."""
-        if self.cfg.terrain == "flat" or not hasattr(self, "_started"):
+        if self.cfg.terrain in ("flat", "custom") or not hasattr(self, "_started"):
             self._started = True
             return
         dist = np.linalg.norm(self._base_xy()[ids] - self.origin[ids], axis=1)
@@ -337,7 +350,9 @@ class AliengoEnv:
         next_clean = q["clean_obs"]
         next_vel = q["vel_b"] * O.LIN_VEL_SCALE
         ids = np.nonzero(done)[0]
-        info = {"timeout": timeout.copy(), "next_clean_obs": next_clean, "next_vel": next_vel}
+        info = {"timeout": timeout.copy(), "next_clean_obs": next_clean, "next_vel": next_vel,
+                "prev_xy": q["qpos"][:, :2].copy(), "prev_vel_b": q["vel_b"]}
+        self._last_q = q  # this step's quantities, before any reset (for evaluation)
         if len(ids):
             self._log_episodes(ids)
             self.reset_idx(ids)

@@ -1,0 +1,283 @@
+"""Evaluate a checkpoint in the training environment (faster than real time, deterministic actions).
+
+    python3 -m tools.train.evaluate walk   CKPT --out DIR   # flat tracking, yaw, gait, estimator
+    python3 -m tools.train.evaluate slope  CKPT --out DIR   # D = 0 / D = 1 on a 15 degree slope
+    python3 -m tools.train.evaluate fig5   CKPT --out DIR   # the paper's Fig. 5 protocol
+    python3 -m tools.train.evaluate table1 CKPT --out DIR [--runs 32]   # the Table I tracks
+    python3 -m tools.train.evaluate all    CKPT --out DIR
+
+Each writes <name>.json (and .npz traces) in DIR. The evaluation model is the nominal one (no
+randomisation), without observation noise, pushes or disturbance forces; the action delay is
+0 or 1 physics step (0-5 ms), the deployment's latency.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import obs as O
+from . import terrain as T
+from .env import AliengoEnv, EnvConfig
+from .nets import HIMActorCritic
+
+PAPER_TABLE1 = {  # the paper's Table I (HIM-HA and baselines), from the training spec
+    "RMA": (5.3, 4.2, 40.180, 33.552, 0.49, 0.40),
+    "WTW": (5.1, 4.2, 36.443, 31.044, 0.46, 0.38),
+    "WBC": (8.4, 7.7, 65.554, 59.338, 0.82, 0.78),
+    "HIM-HA w/o r_HA": (7.4, 6.1, 57.784, 44.271, 0.71, 0.57),
+    "HIM-HA w/o curriculum": (5.9, 4.6, 49.665, 31.935, 0.60, 0.41),
+    "HIM-HA": (8.8, 7.9, 71.602, 67.339, 0.87, 0.79),
+}
+
+
+def load_policy(path, device="cpu") -> HIMActorCritic:
+    ck = torch.load(path, map_location=device, weights_only=True)
+    sd = ck["model_state_dict"]
+    ah = tuple(int(sd[f"actor.{i}.weight"].shape[0]) for i in (0, 2, 4))
+    ch = tuple(int(sd[f"critic.{i}.weight"].shape[0]) for i in (0, 2, 4))
+    net = HIMActorCritic(46, 6, int(sd["critic.0.weight"].shape[1]), 12, ah, ch)
+    net.load_state_dict(sd)
+    net.eval()
+    return net
+
+
+def eval_env(n, hmap=None, spawn_xy=(0.0, 0.0), spawn_yaw=0.0, seed=0, randomise=False) -> AliengoEnv:
+    cfg = EnvConfig(num_envs=n, num_models=4 if randomise else 1, terrain="custom" if hmap is not None else "flat",
+                    noise_level=0.0, max_delay_steps=1, push_interval_s=1e9, force_max=0.0,
+                    randomise=randomise, default_start_prob=1.0, episode_s=1e6)
+    env = AliengoEnv(cfg, seed=seed, nthread=2, hmap=hmap, spawn_xy=spawn_xy, spawn_yaw=spawn_yaw)
+    return env
+
+
+def _yaw(env):
+    q = env.state[:, 4:8]
+    return np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
+
+
+class Rollout:
+    """Run the deterministic policy; commands/D set by a callback per policy step."""
+
+    def __init__(self, net, env):
+        self.net = net
+        self.env = env
+
+    def run(self, steps, schedule, record=None):
+        env = self.env
+        fallen = np.zeros(env.num_envs, bool)
+        fall_step = np.full(env.num_envs, -1)
+        hist, _ = env.observations()
+        # the first observation must see the schedule's first command
+        schedule(0, env)
+        env.history[:] = 0.0
+        env._compute_obs(np.ones(env.num_envs, bool))
+        hist = env.history
+        traces = {k: [] for k in (record or [])}
+        for t in range(steps):
+            with torch.no_grad():
+                o = torch.as_tensor(hist, dtype=torch.float32)
+                a = self.net.act_mean(o).numpy()
+                vel = self.net.estimator(o)[0].numpy() / O.LIN_VEL_SCALE
+            hist, _, _, done, info = env.step(a)
+            q = env._last_q
+            new_fall = done & ~fallen
+            fall_step[new_fall] = t
+            fallen |= done
+            for k in traces:
+                if k == "est_vel":
+                    traces[k].append(vel)
+                elif k == "true_vel":
+                    traces[k].append(info["prev_vel_b"])
+                elif k == "yaw":
+                    traces[k].append(_yaw(env))
+                elif k == "xy":
+                    traces[k].append(info["prev_xy"])
+                else:
+                    traces[k].append(np.array(q[k], dtype=float))
+            schedule(t + 1, env)
+        return fallen, fall_step, {k: np.array(v) for k, v in traces.items()}
+
+
+def _set(env, vx=0.0, vy=0.0, wz=0.0, d=0.0):
+    env.commands[:, 0] = vx
+    env.commands[:, 1] = vy
+    env.commands[:, 2] = wz
+    env.docking[:] = d
+
+
+def eval_walk(net, out: Path, n=8, secs=20.0):
+    res = {}
+    steps = int(secs / 0.02)
+    for name, (vx, wz) in {"forward_0.5": (0.5, 0.0), "yaw_0.5": (0.0, 0.5), "forward_0.5_yaw_0.5": (0.5, 0.5),
+                           "forward_1.0": (1.0, 0.0), "stand": (0.0, 0.0), "dock_0.3": (0.3, 0.0)}.items():
+        env = eval_env(n, spawn_yaw=0.0)
+        d = 1.0 if name.startswith("dock") else 0.0
+        sched = lambda t, e: _set(e, vx, 0.0, wz, d)  # noqa: E731
+        fallen, _, tr = Rollout(net, env).run(steps, sched, ["vel_b", "omega_b", "contact", "est_vel", "grav"])
+        w = slice(int(5 / 0.02), None)  # after 5 s
+        vb = tr["vel_b"][w]
+        c = tr["contact"][w].astype(float)  # SDK legs FR, FL, RR, RL
+        trot = np.mean((c[..., 0] == c[..., 3]) & (c[..., 1] == c[..., 2]))
+        est_err = tr["est_vel"][w] - vb
+        res[name] = {
+            "command": [vx, 0.0, wz], "D": d, "falls": int(fallen.sum()), "runs": n,
+            "mean_vx": float(vb[..., 0].mean()), "mean_vy": float(vb[..., 1].mean()),
+            "mean_wz": float(tr["omega_b"][w][..., 2].mean()),
+            "vx_err": float(abs(vb[..., 0].mean() - vx)), "wz_err": float(abs(tr["omega_b"][w][..., 2].mean() - wz)),
+            "contact_fraction_FR_FL_RR_RL": [float(v) for v in c.mean((0, 1))],
+            "diagonal_pairs_agree": float(trot),
+            "est_vel_rms_xyz": [float(v) for v in np.sqrt(np.mean(est_err ** 2, (0, 1)))],
+            "mean_abs_gx_gy": [float(np.abs(tr["grav"][w][..., 0]).mean()), float(np.abs(tr["grav"][w][..., 1]).mean())],
+        }
+        print(name, json.dumps(res[name]), flush=True)
+    (out / "walk.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+def eval_slope(net, out: Path, n=8, deg=15.0):
+    """Walk up a slope; D = 1 from 6 s to 12 s at the docking speed limit (0.3 m/s)."""
+    hmap = T.fig5_terrain("slope") if deg == 15.0 else None
+    if hmap is None:
+        raise ValueError("only 15 degrees")
+    env = eval_env(n, hmap, spawn_xy=(-1.0, 0.0))
+    t_on, t_off = int(6 / 0.02), int(12 / 0.02)
+
+    def sched(t, e):
+        dock = t_on <= t < t_off
+        _set(e, 0.3 if dock else 0.5, 0.0, 0.0, 1.0 if dock else 0.0)
+
+    fallen, _, tr = Rollout(net, env).run(int(15 / 0.02), sched, ["grav", "vel_b", "xy"])
+    g = tr["grav"]
+    on_slope = tr["xy"][..., 0] > 2.5
+    dock_w = slice(t_on + 50, t_off)   # from 1 s after D = 1
+    pre_w = slice(t_on - 100, t_on)
+    res = {"slope_deg": deg, "runs": n, "falls": int(fallen.sum()),
+           "frac_on_slope_during_dock": float(on_slope[dock_w].mean()),
+           "D0_mean_pitch_deg_before_dock": float(np.degrees(np.arcsin(np.clip(g[pre_w][..., 0], -1, 1))).mean()),
+           "D1_max_abs_gx_after_1s": float(np.abs(g[dock_w][..., 0]).max()),
+           "D1_max_abs_gy_after_1s": float(np.abs(g[dock_w][..., 1]).max()),
+           "D1_mean_abs_gx_after_1s": float(np.abs(g[dock_w][..., 0]).mean()),
+           "D1_frac_steps_gx_gy_below_0.05": float(((np.abs(g[dock_w][..., 0]) < 0.05) & (np.abs(g[dock_w][..., 1]) < 0.05)).mean()),
+           "D1_mean_vx": float(tr["vel_b"][dock_w][..., 0].mean())}
+    print("slope", json.dumps(res), flush=True)
+    np.savez_compressed(out / "slope_trace.npz", grav=g.astype(np.float32), x=tr["xy"][..., 0].astype(np.float32))
+    (out / "slope.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+def eval_fig5(net, out: Path, n=8):
+    """Fig. 5: walk from flat ground onto steps or a slope; D = 1 at policy step 200, 0 at 300."""
+    res = {}
+    traces = {}
+    for kind in ("flat", "slope", "stairs"):
+        env = eval_env(n, T.fig5_terrain(kind), spawn_xy=(-0.7, 0.0))
+
+        def sched(t, e):
+            dock = 200 <= t < 300
+            _set(e, 0.3 if dock else 0.5, 0.0, 0.0, 1.0 if dock else 0.0)
+
+        fallen, _, tr = Rollout(net, env).run(450, sched, ["grav", "xy"])
+        gz = tr["grav"][..., 2]
+        traces[kind] = gz.mean(1)
+        res[kind] = {"falls": int(fallen.sum()), "runs": n,
+                     "mean_gz_steps_150_200": float(gz[150:200].mean()),
+                     "mean_gz_steps_250_300": float(gz[250:300].mean()),
+                     "min_gz_steps_250_300": float(gz[250:300].min()),
+                     "mean_gz_steps_350_450": float(gz[350:].mean()),
+                     "x_at_step_200": float(tr["xy"][200, :, 0].mean())}
+        print("fig5", kind, json.dumps(res[kind]), flush=True)
+    np.savez_compressed(out / "fig5_gz.npz", **{k: v.astype(np.float32) for k, v in traces.items()})
+    (out / "fig5.json").write_text(json.dumps(res, indent=1))
+    try:
+        _plot_fig5(traces, out / "fig5_gz.png")
+    except ImportError:
+        pass
+    return res
+
+
+def _plot_fig5(traces, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    for k, v in traces.items():
+        ax.plot(np.arange(len(v)), v, label=k)
+    ax.axvspan(200, 300, color="0.85", label="D = 1")
+    ax.set_xlabel("policy step (50 Hz)")
+    ax.set_ylabel("g_z (−1 = level)")
+    ax.legend(loc="lower left")
+    ax.set_ylim(-1.005, -0.85)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def eval_table1(net, out: Path, runs=32, max_s=140.0):
+    """Table I: 10 levels of 8 m; vx 0.8, every 5 s D = 1 and vx 0.3 for 3 s. Heading is held by a
+    proportional yaw-rate command (as an operator would steer)."""
+    res = {}
+    for kind in ("stairs", "slopes"):
+        hmap, _ = T.track(kind, width=8.0)
+        rng = np.random.default_rng(7)
+        env = eval_env(runs, hmap, spawn_xy=np.stack([rng.uniform(-1.5, -0.5, runs), rng.uniform(-0.3, 0.3, runs)], 1),
+                       spawn_yaw=rng.uniform(-0.1, 0.1, runs), seed=11, randomise=True)
+
+        def sched(t, e):
+            ts = t * 0.02
+            dock = (ts % 8.0) >= 5.0  # 5 s walking, then 3 s docking
+            yaw = _yaw(e)
+            y = e.state[:, 2]
+            head = np.clip(-0.5 * y, -0.4, 0.4)
+            wz = np.clip(2.0 * (head - yaw), -0.5, 0.5)
+            e.commands[:, 0] = 0.3 if dock else 0.8
+            e.commands[:, 1] = 0.0
+            e.commands[:, 2] = wz
+            e.docking[:] = 1.0 if dock else 0.0
+
+        t0 = time.time()
+        fallen, fall_step, tr = Rollout(net, env).run(int(max_s / 0.02), sched, ["xy"])
+        x = tr["xy"][..., 0]
+        disp = np.array([x[fall_step[i] if fall_step[i] >= 0 else -1, i] for i in range(runs)])
+        disp = np.clip(disp, 0.0, 80.0)
+        level = np.minimum(np.floor(disp / 8.0) + 1, 10)
+        res[kind] = {"runs": runs, "mean_level": float(level.mean()), "mean_displacement_m": float(disp.mean()),
+                     "success_rate": float(np.mean(disp >= 56.0)), "falls": int(fallen.sum()),
+                     "wall_s": round(time.time() - t0, 1),
+                     "levels": [int(v) for v in level], "displacements": [round(float(v), 2) for v in disp]}
+        print("table1", kind, json.dumps({k: v for k, v in res[kind].items() if k not in ("levels", "displacements")}),
+              flush=True)
+    res["paper"] = {k: dict(zip(["level_stairs", "level_slopes", "disp_stairs", "disp_slopes", "success_stairs",
+                                 "success_slopes"], v)) for k, v in PAPER_TABLE1.items()}
+    (out / "table1.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", choices=["walk", "slope", "fig5", "table1", "all"])
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--runs", type=int, default=32, help="Table I runs per track")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    net = load_policy(args.checkpoint)
+    if args.what in ("walk", "all"):
+        eval_walk(net, args.out)
+    if args.what in ("slope", "all"):
+        eval_slope(net, args.out)
+    if args.what in ("fig5", "all"):
+        eval_fig5(net, args.out)
+    if args.what in ("table1", "all"):
+        eval_table1(net, args.out, args.runs)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

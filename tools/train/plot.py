@@ -1,0 +1,66 @@
+"""Learning curves of a run: python3 -m tools.train.plot tools/train/runs/main [--out curves.png]"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+PANELS = [
+    ("mean_step_reward", "mean reward per step"),
+    ("ep/tracking_lin_vel", "lin-vel tracking (per s, max 1.0)"),
+    ("ep/tracking_ang_vel", "yaw tracking (per s, max 0.5)"),
+    ("ep/ep_len_s", "episode length (s)"),
+    ("est_vel_loss", "estimator velocity MSE (x2 units)"),
+    ("ep/r_ha", "r_HA (per s)"),
+    ("cmd_progress", "command curriculum (0..1)"),
+    ("ep/terrain_level", "mean terrain level"),
+    ("std", "action std"),
+]
+
+
+def load(run: Path):
+    rows = []
+    for line in (run / "log.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        if "steps" in r:
+            rows.append(r)
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = load(args.run)
+    steps = np.array([r["steps"] for r in rows]) / 1e6
+    wall = np.array([r["wall_s"] for r in rows]) / 60
+    fig, axes = plt.subplots(3, 3, figsize=(12, 8))
+    for ax, (key, title) in zip(axes.ravel(), PANELS):
+        y = np.array([r.get(key, np.nan) for r in rows], dtype=float)
+        ax.plot(steps, y, lw=0.6, color="0.6")
+        if len(y) > 20:
+            k = 15
+            ys = np.convolve(np.nan_to_num(y, nan=np.nanmean(y)), np.ones(k) / k, mode="valid")
+            ax.plot(steps[k - 1:], ys, lw=1.4)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("M env steps", fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.suptitle(f"{args.run.name}: {rows[-1]['iter']} iterations, {steps[-1]:.1f} M steps, "
+                 f"{wall[-1]:.0f} min", fontsize=10)
+    fig.tight_layout()
+    out = args.out or args.run / "curves.png"
+    fig.savefig(out, dpi=100)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
