@@ -41,7 +41,7 @@ class RewardWeights:
     ha_beta0: float = 0.05
     ha_beta1: float = 0.5
     ha_delta: float = 0.001
-    termination: float = -10.0   # once, on a fall (not on a time-out): dying early never pays
+    termination: float = -3.0    # once, on a fall (not on a time-out): dying early never pays
 
 
 @dataclass
@@ -55,7 +55,7 @@ class EnvConfig:
     terrain_seed: int = 0
     base_height_target: float = 0.34
     tracking_sigma: float = 0.25
-    air_time_target: float = 0.3
+    air_time_target: float = 0.25
     noise_level: float = 1.0
     max_delay_steps: int = 3
     push_interval_s: float = 16.0
@@ -65,17 +65,18 @@ class EnvConfig:
     randomise: bool = True
     command_resample_s: float = 10.0
     # D = 0 command ranges: start, full (the command curriculum interpolates)
-    vx_start: tuple = (-0.3, 0.6)
+    vx_start: tuple = (0.0, 0.8)      # forward first: standing must not pay
     vx_full: tuple = (-1.0, 1.0)
-    vy_start: float = 0.2
+    vy_start: float = 0.1
     vy_full: float = 0.5
-    wz_start: float = 0.5
+    wz_start: float = 0.3
     wz_full: float = 1.0
     # D = 1 (docking) limits, as config/aliengo.toml [command] docking_max_*
     dock_vx: tuple = (-0.1, 0.3)
     dock_vy: float = 0.1
     dock_wz: float = 0.2
     dock_episode_prob: float = 0.6
+    dock_episode_prob_early: float = 0.15  # until the command curriculum starts (it walks)
     dock_on_s: tuple = (2.0, 5.0)
     dock_off_s: tuple = (2.0, 6.0)
     stand_prob: float = 0.1
@@ -268,7 +269,8 @@ class AliengoEnv:
         self.cmd_dist[ids] = 0.0
         self.dock_time[ids] = 0.0
         self.dock_tilt[ids] = 0.0
-        self.dock_enabled[ids] = self.rng.random(n) < c.dock_episode_prob
+        p_dock = c.dock_episode_prob if self.cmd_progress > 0.0 else c.dock_episode_prob_early
+        self.dock_enabled[ids] = self.rng.random(n) < p_dock
         self.docking[ids] = (self.dock_enabled[ids] & (self.rng.random(n) < 0.3)).astype(float)
         on = self.docking[ids] > 0.5
         self.dock_timer[ids] = np.where(on, self.rng.uniform(*c.dock_on_s, n), self.rng.uniform(*c.dock_off_s, n))

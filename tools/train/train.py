@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -297,6 +298,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    # SIGTERM ends the run like Ctrl-C: the finally clause below saves the last iteration
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     torch.set_num_threads(args.torch_threads)
     torch.manual_seed(args.seed)
     terrain = args.terrain

@@ -164,3 +164,35 @@ def test_checkpoint_layout_and_export(tmp_path):
         a, v = himha_net.run_onnxruntime(out, x)
         np.testing.assert_allclose(a, a_ref, atol=2e-5)
         np.testing.assert_allclose(v, v_ref, atol=2e-5)
+
+
+def test_table1_tracks_follow_the_protocol():
+    hs, _ = T.track("stairs")
+    h = hs.heights[hs.heights.shape[0] // 2]
+    x = hs.x0 + np.arange(len(h)) * hs.res
+    for lv in (0, 4, 9):
+        seg = h[(x >= lv * 8.0) & (x < lv * 8.0 + 2.0)]
+        steps = np.diff(seg)
+        rises = steps[steps > 1e-9]
+        np.testing.assert_allclose(rises, 0.10 + 0.01 * lv, atol=1e-9)
+    hl, _ = T.track("slopes")
+    h = hl.heights[0]
+    x = hl.x0 + np.arange(len(h)) * hl.res
+    for lv in (0, 3):
+        m = (x >= lv * 8.0 + 0.5) & (x < lv * 8.0 + 1.5)
+        grad = np.diff(h[m]) / hl.res
+        np.testing.assert_allclose(grad, np.tan(0.15 + 0.05 * lv), rtol=1e-6)
+    assert h[np.argmin(np.abs(x - 80.0))] < 1e-9   # back to the ground at the end
+
+
+def test_evaluation_protocols_run(tmp_path):
+    from tools.train import evaluate as V
+    env = _small_env()
+    runner = Runner(env, PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    ck = runner.save(tmp_path / "model_0.pt")
+    net = V.load_policy(ck)
+    e = V.eval_env(2, T.fig5_terrain("stairs"), spawn_xy=(-0.7, 0.0))
+    fallen, fall_step, tr = V.Rollout(net, e).run(5, lambda t, env: V._set(env, 0.5, 0, 0, float(t >= 3)),
+                                                  ["grav", "xy", "est_vel"])
+    assert tr["grav"].shape == (5, 2, 3) and tr["est_vel"].shape == (5, 2, 3)
+    assert np.all(e.docking == 1.0)
