@@ -32,7 +32,9 @@ class RewardWeights:
     collision: float = -1.0
     dof_pos_limits: float = -10.0
     feet_air_time: float = 1.0
-    diagonal_sync: float = 0.3
+    diagonal_sync: float = 0.6
+    feet_slip: float = -1.0         # sum over feet in contact of |v_foot_xy|^2: no dragging
+    contact_balance: float = -2.0   # spread of the feet's contact fractions (1 s EMA): no 3-legged gaits
     hip_pos: float = -1.0
     stand_still: float = -0.2
     # r_HA = alpha(D) max(gx^2 + gy^2 - delta, 0) + beta(D) (wx^2 + wy^2), entered with a minus
@@ -150,6 +152,7 @@ class AliengoEnv:
         self.ep_len = np.zeros(E, dtype=np.int64)
         self.air_time = np.zeros((E, 4))
         self.last_contact = np.zeros((E, 4), bool)
+        self.contact_ema = np.full((E, 4), 0.5)
         self.dq_prev = np.zeros((E, 12))
         self.force = np.zeros((E, 3))
         self.push_timer = np.zeros(E)
@@ -263,6 +266,7 @@ class AliengoEnv:
         self.ep_len[ids] = 0
         self.air_time[ids] = 0.0
         self.last_contact[ids] = True
+        self.contact_ema[ids] = 0.5
         self.dq_prev[ids] = qvel[:, 6:]
         self.force[ids] = 0.0
         self.push_timer[ids] = self.rng.uniform(0.3, 1.0, n) * c.push_interval_s
@@ -441,6 +445,10 @@ class AliengoEnv:
         # trot: one diagonal pair (SDK order FR 0, FL 1, RR 2, RL 3) in stance, the other in swing
         trot = (contact[:, 0] == contact[:, 3]) & (contact[:, 1] == contact[:, 2]) & (contact[:, 0] != contact[:, 1])
         t["diagonal_sync"] = w.diagonal_sync * trot * moving
+        t["feet_slip"] = w.feet_slip * np.sum(contact * fv_xy ** 2, 1)
+        self.contact_ema += (contact - self.contact_ema) * (dt / 1.0)
+        spread = np.sum((self.contact_ema - self.contact_ema.mean(1, keepdims=True)) ** 2, 1)
+        t["contact_balance"] = w.contact_balance * spread * moving
         t["hip_pos"] = w.hip_pos * np.sum(qj[:, [0, 3, 6, 9]] ** 2, 1)
         t["stand_still"] = w.stand_still * np.sum(np.abs(qj - M.DEFAULT_POSE_SDK), 1) * ~moving
         t = {k: v * dt for k, v in t.items()}

@@ -43,6 +43,7 @@ class PPOConfig:
     actor_hidden: tuple = (128, 64, 32)
     critic_hidden: tuple = (256, 128, 64)
     init_std: float = 0.6
+    std_max: float = 0.0          # > 0: clamp the action std from above after every update
     save_every: int = 50
 
 
@@ -263,6 +264,9 @@ class Runner:
                 sums["est_vel_loss"] += vel_loss.item()
                 sums["swap_loss"] += swap.item()
                 count += 1
+        if c.std_max > 0:
+            with torch.no_grad():
+                self.net.std.clamp_(max=c.std_max)
         out = {k: v / count for k, v in sums.items()}
         out["std"] = self.net.std.mean().item()
         return out
@@ -289,6 +293,9 @@ def main(argv=None) -> int:
     ap.add_argument("--actor-hidden", type=int, nargs=3, default=[128, 64, 32])
     ap.add_argument("--critic-hidden", type=int, nargs=3, default=[256, 128, 64])
     ap.add_argument("--save-every", type=int, default=50)
+    ap.add_argument("--std-max", type=float, default=0.35,
+                    help="upper bound on the action std (the deterministic policy must walk by itself)")
+    ap.add_argument("--entropy-coef", type=float, default=0.005)
     ap.add_argument("--resume", type=Path, default=None)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=2, help="MuJoCo rollout threads")
@@ -310,7 +317,8 @@ def main(argv=None) -> int:
     start = "flat" if terrain == "auto" else terrain
     env_cfg = make_env_config(args, start)
     ppo = PPOConfig(steps_per_env=args.steps_per_env, actor_hidden=tuple(args.actor_hidden),
-                    critic_hidden=tuple(args.critic_hidden), save_every=args.save_every)
+                    critic_hidden=tuple(args.critic_hidden), save_every=args.save_every,
+                    std_max=args.std_max, entropy_coef=args.entropy_coef)
     env = AliengoEnv(env_cfg, seed=args.seed, nthread=args.threads)
     switch = None
     if terrain == "auto":
