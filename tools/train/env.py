@@ -34,7 +34,9 @@ class RewardWeights:
     feet_air_time: float = 1.0
     diagonal_sync: float = 0.6
     feet_slip: float = -1.0         # sum over feet in contact of |v_foot_xy|^2: no dragging
-    contact_balance: float = -2.0   # spread of the feet's contact fractions (1 s EMA): no 3-legged gaits
+    contact_balance: float = 0.0    # spread of the feet's contact fractions (1 s EMA); off: slow credit
+    air_limit: float = -2.0         # per foot, seconds in the air beyond 0.5 s (a foot held up)
+    stance_limit: float = -2.0      # per foot while moving, seconds in contact beyond 0.6 s (dragging)
     hip_pos: float = -1.0
     stand_still: float = -0.2
     # r_HA = alpha(D) max(gx^2 + gy^2 - delta, 0) + beta(D) (wx^2 + wy^2), entered with a minus
@@ -153,6 +155,7 @@ class AliengoEnv:
         self.air_time = np.zeros((E, 4))
         self.last_contact = np.zeros((E, 4), bool)
         self.contact_ema = np.full((E, 4), 0.5)
+        self.stance_time = np.zeros((E, 4))
         self.dq_prev = np.zeros((E, 12))
         self.force = np.zeros((E, 3))
         self.push_timer = np.zeros(E)
@@ -267,13 +270,15 @@ class AliengoEnv:
         self.air_time[ids] = 0.0
         self.last_contact[ids] = True
         self.contact_ema[ids] = 0.5
+        self.stance_time[ids] = 0.0
         self.dq_prev[ids] = qvel[:, 6:]
         self.force[ids] = 0.0
         self.push_timer[ids] = self.rng.uniform(0.3, 1.0, n) * c.push_interval_s
         self.cmd_dist[ids] = 0.0
         self.dock_time[ids] = 0.0
         self.dock_tilt[ids] = 0.0
-        p_dock = c.dock_episode_prob if self.cmd_progress > 0.0 else c.dock_episode_prob_early
+        ramp = min(1.0, self.cmd_progress / 0.5)
+        p_dock = c.dock_episode_prob_early + ramp * (c.dock_episode_prob - c.dock_episode_prob_early)
         self.dock_enabled[ids] = self.rng.random(n) < p_dock
         self.docking[ids] = (self.dock_enabled[ids] & (self.rng.random(n) < 0.3)).astype(float)
         on = self.docking[ids] > 0.5
@@ -437,7 +442,11 @@ class AliengoEnv:
         contact = q["contact"]
         filt = contact | self.last_contact
         first = (self.air_time > 0) & filt
+        moving = (np.linalg.norm(cmd[:, :2], axis=1) > 0.05) | (np.abs(cmd[:, 2]) > 0.1)
         self.air_time += dt
+        self.stance_time = np.where(contact, self.stance_time + dt, 0.0)
+        t["air_limit"] = w.air_limit * np.sum(np.clip(self.air_time - 0.5, 0, None), 1)
+        t["stance_limit"] = w.stance_limit * np.sum(np.clip(self.stance_time - 0.6, 0, None), 1) * moving
         moving = (np.linalg.norm(cmd[:, :2], axis=1) > 0.05) | (np.abs(cmd[:, 2]) > 0.1)
         t["feet_air_time"] = w.feet_air_time * np.sum((self.air_time - c.air_time_target) * first, 1) * moving
         self.air_time *= ~filt

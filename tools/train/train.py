@@ -43,6 +43,7 @@ class PPOConfig:
     actor_hidden: tuple = (128, 64, 32)
     critic_hidden: tuple = (256, 128, 64)
     init_std: float = 0.6
+    curriculum_step: float = 0.005  # command curriculum progress per iteration that tracks well
     std_max: float = 0.0          # > 0: clamp the action std from above after every update
     save_every: int = 50
 
@@ -163,7 +164,7 @@ class Runner:
             ep = env.pop_episode_log()
             self._curricula(ep)
             if (self.make_terrain_env is not None and env.cfg.terrain == "flat"
-                    and env.cmd_progress >= 0.4):
+                    and env.cmd_progress >= 0.5):
                 new = self.make_terrain_env()
                 new.cmd_progress = env.cmd_progress
                 new.terrain_unlocked = True
@@ -199,8 +200,8 @@ class Runner:
         good = (ep["tracking_lin_vel"] > 0.8 * w.tracking_lin_vel and
                 ep["tracking_ang_vel"] > 0.7 * w.tracking_ang_vel and ep.get("ep_len_s", 0) > 15.0)
         if good:
-            env.cmd_progress = min(1.0, env.cmd_progress + 0.02)
-        if env.cmd_progress >= 0.4 and not env.terrain_unlocked and env.cfg.terrain != "flat":
+            env.cmd_progress = min(1.0, env.cmd_progress + self.cfg.curriculum_step)
+        if env.cmd_progress >= 0.5 and not env.terrain_unlocked and env.cfg.terrain != "flat":
             env.terrain_unlocked = True
 
     def _update(self, obs_b, cobs_b, act_b, logp_b, mu_b, val_b, adv, ret, nclean_b, nvel_b):
@@ -285,7 +286,7 @@ def main(argv=None) -> int:
     ap.add_argument("--num-envs", type=int, default=512)
     ap.add_argument("--num-models", type=int, default=8, help="domain-randomised model variants")
     ap.add_argument("--terrain", choices=["auto", "curriculum", "flat"], default="auto",
-                    help="auto: flat ground (a plane, fast) until the command curriculum reaches 0.4, "
+                    help="auto: flat ground (a plane, fast) until the command curriculum reaches 0.5, "
                          "then the terrain curriculum")
     ap.add_argument("--levels", type=int, default=0)
     ap.add_argument("--iters", type=int, default=3000)
@@ -297,6 +298,8 @@ def main(argv=None) -> int:
                     help="upper bound on the action std (the deterministic policy must walk by itself)")
     ap.add_argument("--entropy-coef", type=float, default=0.005)
     ap.add_argument("--resume", type=Path, default=None)
+    ap.add_argument("--reset-curriculum", action="store_true",
+                    help="with --resume: start the command curriculum over (flat ground, forward first)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=2, help="MuJoCo rollout threads")
     ap.add_argument("--torch-threads", type=int, default=1,
@@ -327,6 +330,11 @@ def main(argv=None) -> int:
     runner = Runner(env, ppo, args.run_dir, args.device, make_terrain_env=switch)
     if args.resume:
         runner.load(args.resume)
+        if args.reset_curriculum:
+            env.cmd_progress = 0.0
+            env.terrain_unlocked = False
+            env.max_level = 0
+            env.level[:] = 0
         print(f"resumed from {args.resume} at iteration {runner.iter}", flush=True)
     (args.run_dir / "config.json").write_text(json.dumps(
         {"argv": sys.argv[1:], "env": dataclasses.asdict(env_cfg), "ppo": dataclasses.asdict(ppo),
