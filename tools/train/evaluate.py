@@ -145,7 +145,7 @@ def eval_slope(net, out: Path, n=8, deg=15.0):
     hmap = T.fig5_terrain("slope") if deg == 15.0 else None
     if hmap is None:
         raise ValueError("only 15 degrees")
-    env = eval_env(n, hmap, spawn_xy=(-1.0, 0.0))
+    env = eval_env(n, hmap, spawn_xy=(0.8, 0.0))   # the slope starts at x = 1.5 m
     t_on, t_off = int(6 / 0.02), int(12 / 0.02)
 
     def sched(t, e):
@@ -154,7 +154,7 @@ def eval_slope(net, out: Path, n=8, deg=15.0):
 
     fallen, _, tr = Rollout(net, env).run(int(15 / 0.02), sched, ["grav", "vel_b", "xy"])
     g = tr["grav"]
-    on_slope = tr["xy"][..., 0] > 2.5
+    on_slope = tr["xy"][..., 0] > 2.0   # all four feet past the foot of the slope
     dock_w = slice(t_on + 50, t_off)   # from 1 s after D = 1
     pre_w = slice(t_on - 100, t_on)
     res = {"slope_deg": deg, "runs": n, "falls": int(fallen.sum()),
@@ -176,7 +176,7 @@ def eval_fig5(net, out: Path, n=8):
     res = {}
     traces = {}
     for kind in ("flat", "slope", "stairs"):
-        env = eval_env(n, T.fig5_terrain(kind), spawn_xy=(-0.7, 0.0))
+        env = eval_env(n, T.fig5_terrain(kind), spawn_xy=(0.8, 0.0))  # the terrain starts at 1.5 m
 
         def sched(t, e):
             dock = 200 <= t < 300

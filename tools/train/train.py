@@ -43,7 +43,9 @@ class PPOConfig:
     actor_hidden: tuple = (128, 64, 32)
     critic_hidden: tuple = (256, 128, 64)
     init_std: float = 0.6
-    curriculum_step: float = 0.005  # command curriculum progress per iteration that tracks well
+    curriculum_step: float = 0.01   # command curriculum progress per iteration that tracks well
+    curriculum_lin: float = 0.7     # "tracks well": lin tracking above this share of its weight
+    curriculum_ang: float = 0.6     # ... and yaw tracking above this share
     std_max: float = 0.0          # > 0: clamp the action std from above after every update
     save_every: int = 50
 
@@ -197,8 +199,9 @@ class Runner:
         if "tracking_lin_vel" not in ep:
             return
         w = env.cfg.rewards
-        good = (ep["tracking_lin_vel"] > 0.8 * w.tracking_lin_vel and
-                ep["tracking_ang_vel"] > 0.7 * w.tracking_ang_vel and ep.get("ep_len_s", 0) > 15.0)
+        good = (ep["tracking_lin_vel"] > self.cfg.curriculum_lin * w.tracking_lin_vel and
+                ep["tracking_ang_vel"] > self.cfg.curriculum_ang * w.tracking_ang_vel and
+                ep.get("ep_len_s", 0) > 15.0)
         if good:
             env.cmd_progress = min(1.0, env.cmd_progress + self.cfg.curriculum_step)
         if env.cmd_progress >= 0.5 and not env.terrain_unlocked and env.cfg.terrain != "flat":
