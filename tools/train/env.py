@@ -58,7 +58,7 @@ class EnvConfig:
     columns: list = field(default_factory=lambda: list(T.TYPES_10))
     terrain_seed: int = 0
     base_height_target: float = 0.34
-    tracking_sigma: float = 0.25
+    tracking_sigma: float = 0.15     # HIMLoco 0.25; tighter against the speed undershoot seen at 0.25
     air_time_target: float = 0.25
     noise_level: float = 1.0
     max_delay_steps: int = 3

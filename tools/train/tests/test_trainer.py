@@ -196,3 +196,15 @@ def test_evaluation_protocols_run(tmp_path):
                                                   ["grav", "xy", "est_vel"])
     assert tr["grav"].shape == (5, 2, 3) and tr["est_vel"].shape == (5, 2, 3)
     assert np.all(e.docking == 1.0)
+
+
+def test_sim2sim_runs_the_deployment_loop():
+    from tools.train import sim2sim
+    r = sim2sim.run(REPO_ROOT_POLICY, secs=0.3, vx=0.5)
+    assert len(r["t"]) == 15  # 50 Hz for 0.3 s
+    assert r["grav"].shape == (15, 3) and np.all(np.isfinite(r["est"]))
+
+
+from conftest import REPO_ROOT as _ROOT  # noqa: E402
+
+REPO_ROOT_POLICY = _ROOT / "policies" / "himha_test.onnx"
