@@ -239,7 +239,11 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
             undocked = true;
         }
     }
-    at(walk_until + 0.5 * scale);
+    // Back to a still stand before lying down: sitting straight out of a gait can tip a
+    // walking robot over.
+    at(walk_until + 0.2 * scale);
+    say(kind::STAND, [0.0; 4])?;
+    at(walk_until + 1.2 * scale);
     say(kind::SIT, [0.0; 4])?;
     Ok(())
 }

@@ -504,9 +504,9 @@ impl<E: PolicyEngine> Controller<E> {
                 m => Err(Refusal::NotFrom(m)),
             },
             Request::Sit => {
-                let Some(st) = input.state else {
+                if input.state.is_none() {
                     return Err(Refusal::NoState);
-                };
+                }
                 match self.mode {
                     // From the target last sent, not the measured pose: the holding torque
                     // must not drop in one step.

@@ -1,0 +1,224 @@
+"""A policy through the whole deployment chain: `himha sim --plant mujoco`, driven like a user would.
+
+    python3 tools/sim_eval.py --policy policies/himha_aliengo.onnx --out DIR
+                              [--himha target/release/himha] [--only flat_forward,flat_yaw,slope_dock]
+
+Each scenario is one `himha sim` process (service + MuJoCo plant behind the robot's UDP protocol,
+with its recorder on), driven through the CLI (`stand`, `walk`, `dock on/off`), then read back
+from its MCAP recording: the plant's ground truth (/himha/truth), the service's state
+(/himha/state) and the policy's velocity estimate (/himha/policy). Writes DIR/sim_eval.json and
+keeps each run's recording and summary under DIR/<scenario>/.
+
+- flat_forward: 20 s at vx = 0.5 m/s on flat ground; mean forward speed (world x), falls.
+- flat_yaw: 10 s at wz = 0.5 rad/s; mean yaw rate.
+- slope_dock: walking up a 15 degree slope at 0.3 m/s; D = 1 for 4 s; trunk pitch with D = 0
+  against the slope, |g_x| and |g_y| from 1 s after D = 1 to its end.
+The first `--settle` seconds (default 2) of each walk are left out of the means (the gait
+starts from a still stand).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def gravity_xy(quat_wxyz):
+    """Projected gravity (g_x, g_y) from a (w, x, y, z) quaternion, as the policy sees it."""
+    w, x, y, z = quat_wxyz
+    return 2.0 * (w * y - x * z), -2.0 * (w * x + y * z)
+
+
+class Sim:
+    """One `himha sim` process on a scene with the recorder on, and the CLI to drive it."""
+
+    def __init__(self, himha: Path, policy: Path, scene: str, duration_s: float, out: Path):
+        self.himha, self.out = himha, out
+        out.mkdir(parents=True, exist_ok=True)
+        self.instance = f"eval{os.getpid()}{abs(hash(scene)) % 10000}"
+        text = (REPO / "config" / "sim.toml").read_text()
+        text = text.replace('"../policies/himha_test.onnx"', json.dumps(str(policy.resolve())))
+        text = text.replace('"../assets/aliengo/aliengo.xml"',
+                            json.dumps(str(REPO / "assets" / "aliengo" / "aliengo.xml")))
+        text = text.replace('"../recordings"', json.dumps(str(out / "recordings")))
+        text = text.replace("enabled = false                   # `himha record",
+                            "enabled = true                    # `himha record")
+        assert "enabled = true " in text, "config/sim.toml's [record] line changed"
+        (out / "sim.toml").write_text(text)
+        self.summary = out / "summary.json"
+        self.log = open(out / "sim.log", "w")
+        self.proc = subprocess.Popen(
+            [str(himha), "sim", "--config", str(out / "sim.toml"), "--plant", "mujoco",
+             "--scene", scene, "--script", "none", "--duration", str(duration_s),
+             "--summary-json", str(self.summary), "--instance", self.instance, "--no-link"],
+            stdout=self.log, stderr=subprocess.STDOUT)
+        self.t0 = time.monotonic()
+        self.wait_for(lambda s: s.get("robot_ok") is True, 30.0, "the plant to answer")
+
+    def cli(self, *args, background=False):
+        cmd = [str(self.himha), *args, "--instance", self.instance]
+        if background:
+            return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+    def status(self):
+        r = self.cli("status", "--json")
+        if r.returncode != 0:
+            return {}
+        try:
+            return json.loads(r.stdout)
+        except json.JSONDecodeError:
+            return {}
+
+    def wait_for(self, pred, timeout_s, what):
+        t = time.monotonic()
+        while time.monotonic() - t < timeout_s:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"himha sim ended while waiting for {what}; see {self.log.name}")
+            if pred(self.status()):
+                return
+            time.sleep(0.1)
+        raise RuntimeError(f"timed out waiting for {what}")
+
+    def stand(self):
+        r = self.cli("stand")
+        assert r.returncode == 0, r.stdout
+        self.wait_for(lambda s: s.get("ramp_done") is True, 15.0, "the stand-up")
+        time.sleep(0.5)
+
+    def finish(self):
+        self.proc.wait(timeout=120)
+        self.log.close()
+        return json.loads(self.summary.read_text())
+
+
+def read_recording(directory: Path):
+    """The truth samples and the (time, mode, D) of every state in the run's MCAP files."""
+    truth, states, estimates = [], [], []
+    for f in sorted(directory.rglob("*.mcap")):
+        with open(f, "rb") as fh:
+            for _, channel, msg in make_reader(fh).iter_messages(
+                    topics=["/himha/truth", "/himha/state", "/himha/policy"]):
+                v = json.loads(msg.data)
+                t = msg.log_time * 1e-9
+                if channel.topic == "/himha/truth":
+                    truth.append((t, v))
+                elif channel.topic == "/himha/state":
+                    states.append((t, v["mode"], v["docking"]))
+                else:
+                    estimates.append((t, v))
+    truth.sort(key=lambda x: x[0])
+    states.sort(key=lambda x: x[0])
+    return truth, states, estimates
+
+
+def window(truth, t_from, t_to):
+    return [v for t, v in truth if t_from <= t <= t_to]
+
+
+def falls(summary):
+    """Falls the plant saw, the supervisor's trips, and the estimate's error over the run."""
+    return {"plant_falls": summary["ground_truth"]["falls"], "trips": summary["trips"],
+            "final_mode": summary["final_mode"],
+            "estimate_rms_xy_mps": summary["velocity_estimate_error"]["rms_xy_mps"],
+            "estimate_rms_mps": summary["velocity_estimate_error"]["rms_mps"]}
+
+
+def flat_forward(args, out):
+    s = Sim(args.himha, args.policy, "flat", 40.0, out)
+    s.stand()
+    t_walk = time.time()
+    walk = s.cli("walk", "--vx", "0.5", "--for", "20")
+    t_end = time.time()
+    summary = s.finish()
+    truth, _, _ = read_recording(out / "recordings")
+    w = window(truth, t_walk + args.settle, t_end)
+    assert w, "no ground truth recorded while walking"
+    vx = (w[-1]["pos_m"][0] - w[0]["pos_m"][0]) / (w[-1]["sim_time_s"] - w[0]["sim_time_s"])
+    return {"command_mps": 0.5, "walk_s": round(t_end - t_walk, 2),
+            "walk_exit": walk.returncode, "mean_forward_speed_mps": vx,
+            "mean_vel_body_x_mps": float(np.mean([v["vel_body_mps"][0] for v in w])),
+            "mean_height_m": float(np.mean([v["height_m"] for v in w])),
+            "max_tilt_deg": math.degrees(max(v["tilt_rad"] for v in w)), **falls(summary)}
+
+
+def flat_yaw(args, out):
+    s = Sim(args.himha, args.policy, "flat", 30.0, out)
+    s.stand()
+    t_walk = time.time()
+    walk = s.cli("walk", "--wz", "0.5", "--for", "10")
+    t_end = time.time()
+    summary = s.finish()
+    truth, _, _ = read_recording(out / "recordings")
+    w = window(truth, t_walk + args.settle, t_end)
+    assert w, "no ground truth recorded while turning"
+    yaw = np.unwrap([v["rpy_rad"][2] for v in w])
+    rate = (yaw[-1] - yaw[0]) / (w[-1]["sim_time_s"] - w[0]["sim_time_s"])
+    return {"command_radps": 0.5, "walk_exit": walk.returncode, "mean_yaw_rate_radps": float(rate),
+            "max_tilt_deg": math.degrees(max(v["tilt_rad"] for v in w)), **falls(summary)}
+
+
+def slope_dock(args, out, slope_deg=15.0):
+    s = Sim(args.himha, args.policy, f"slope:{slope_deg:g}", 40.0, out)
+    s.stand()
+    t_walk = time.time()
+    walk = s.cli("walk", "--vx", "0.3", "--for", "12", background=True)
+    time.sleep(4.0)
+    t_dock = time.time()
+    s.cli("dock", "on", "--lease", "10")
+    time.sleep(4.0)
+    t_undock = time.time()
+    s.cli("dock", "off")
+    walk.wait(timeout=60)
+    t_end = time.time()
+    summary = s.finish()
+    truth, states, _ = read_recording(out / "recordings")
+    before = window(truth, t_walk + args.settle, t_dock)
+    docked = window(truth, t_dock + 1.0, t_undock)
+    assert before and docked, "no ground truth recorded on the slope"
+    g = np.array([gravity_xy(v["quat_wxyz"]) for v in docked])
+    d_on = [t for t, _, d in states if d == 1]
+    return {"slope_deg": slope_deg, "walk_exit": walk.returncode,
+            "pitch_d0_deg_mean": math.degrees(float(np.mean([v["rpy_rad"][1] for v in before]))),
+            "docking_seen_s": round(d_on[-1] - d_on[0], 2) if d_on else 0.0,
+            "gx_abs_max_d1": float(np.abs(g[:, 0]).max()), "gy_abs_max_d1": float(np.abs(g[:, 1]).max()),
+            "gx_abs_mean_d1": float(np.abs(g[:, 0]).mean()), "gy_abs_mean_d1": float(np.abs(g[:, 1]).mean()),
+            "speed_d1_mps": float(np.mean([v["vel_body_mps"][0] for v in docked])),
+            **falls(summary)}
+
+
+SCENARIOS = {"flat_forward": flat_forward, "flat_yaw": flat_yaw, "slope_dock": slope_dock}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--himha", type=Path, default=REPO / "target" / "release" / "himha")
+    ap.add_argument("--only", default=",".join(SCENARIOS))
+    ap.add_argument("--settle", type=float, default=2.0)
+    args = ap.parse_args(argv)
+    if not args.himha.exists():
+        sys.exit(f"{args.himha} does not exist: build it with `cargo build --release`")
+    results = {}
+    for name in args.only.split(","):
+        print(f"== {name}", flush=True)
+        results[name] = SCENARIOS[name](args, args.out / name)
+        print(json.dumps(results[name], indent=1), flush=True)
+    (args.out / "sim_eval.json").write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
