@@ -84,6 +84,8 @@ class EnvConfig:
     dock_on_s: tuple = (2.0, 5.0)
     dock_off_s: tuple = (2.0, 6.0)
     stand_prob: float = 0.1
+    straight_prob: float = 0.4
+    turn_prob: float = 0.1
     default_start_prob: float = 0.5      # reset exactly in the default pose, at rest
     height_x: tuple = (-0.5, 0.5, 11)
     height_y: tuple = (-0.3, 0.3, 7)
@@ -198,7 +200,14 @@ class AliengoEnv:
             k = int(dock.sum())
             cmd[dock] = np.stack([self.rng.uniform(*c.dock_vx, k), self.rng.uniform(-c.dock_vy, c.dock_vy, k),
                                   self.rng.uniform(-c.dock_wz, c.dock_wz, k)], 1)
-        small = np.linalg.norm(cmd[:, :2], axis=1) < 0.1
+        # 40 % walk straight (the terrain curriculum needs robots that get away from their tile's
+        # centre), 10 % turn in place (rare otherwise)
+        straight = self.rng.random(n) < c.straight_prob
+        cmd[straight & ~dock, 2] = 0.0
+        turn = (self.rng.random(n) < c.turn_prob) & ~dock
+        cmd[turn, :2] = 0.0
+        cmd[turn, 2] = self.rng.uniform(0.2, max(wz, 0.21), int(turn.sum())) * self.rng.choice([-1.0, 1.0], int(turn.sum()))
+        small = (np.linalg.norm(cmd[:, :2], axis=1) < 0.1) & ~turn
         cmd[small, :2] = 0.0
         stand = self.rng.random(n) < c.stand_prob
         cmd[stand] = 0.0
