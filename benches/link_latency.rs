@@ -58,7 +58,7 @@ fn main() {
         .unwrap()
         .port();
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let mut cfg = Config::load(&root.join("config/sim.toml")).expect("config/sim.toml");
+    let mut cfg = Config::load(&root.join("config/stub.toml")).expect("config/stub.toml");
     cfg.ipc.instance = format!("uavlink-bench-{}", std::process::id());
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();
     cfg.link.listen = vec![format!("tcp/127.0.0.1:{port}")];

@@ -86,7 +86,7 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(30.0);
     let mut cfg =
-        Config::load(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml")).unwrap();
+        Config::load(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/stub.toml")).unwrap();
     cfg.link.enabled = false;
     cfg.ipc.instance = format!("bench-physics-{}", std::process::id());
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();

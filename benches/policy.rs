@@ -16,7 +16,7 @@ use himha::robot::joints::Sdk;
 fn main() {
     println!("policy runtime on {}", common::machine());
     let cfg =
-        Config::load(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml")).unwrap();
+        Config::load(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/stub.toml")).unwrap();
     let (engine, contract) = OnnxPolicy::load(&cfg.resolve(&cfg.policy.model), &cfg).unwrap();
     let (kp, kd) = (contract.kp, contract.kd);
     let mut runner = PolicyRunner::new(engine, contract, &cfg);

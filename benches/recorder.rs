@@ -33,7 +33,7 @@ fn loadavg() -> String {
 
 fn run(seconds: f64, with_recorder: bool) -> (RunSummary, Option<(RecordReport, u64)>) {
     let mut cfg =
-        Config::load(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml")).unwrap();
+        Config::load(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/stub.toml")).unwrap();
     cfg.link.enabled = false;
     cfg.ipc.instance = format!("bench-rec-{}-{}", std::process::id(), with_recorder as u8);
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();

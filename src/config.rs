@@ -1199,7 +1199,7 @@ mod tests {
 
     #[test]
     fn shipped_configs_load() {
-        for f in ["config/aliengo.toml", "config/sim.toml"] {
+        for f in ["config/aliengo.toml", "config/sim.toml", "config/stub.toml"] {
             let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(f);
             let cfg = Config::load(&path).unwrap_or_else(|e| panic!("{e}"));
             assert!(cfg.resolve(&cfg.policy.model).exists(), "{f}: model path");

@@ -206,7 +206,7 @@ fn replay_runs_the_loop_pipeline_over_frames_and_pcap_alike() {
     std::fs::write(&raw, frames.concat()).unwrap();
     let pcap = dir.path().join("capture.pcap");
     write_pcap(&pcap, &frames);
-    let cfg_path = root().join("config/sim.toml");
+    let cfg_path = root().join("config/stub.toml");
     let out_raw = dir.path().join("raw.jsonl");
     let out_pcap = dir.path().join("pcap.jsonl");
     let common = [
@@ -300,7 +300,7 @@ fn replay_refuses_a_file_that_is_not_whole_frames() {
     let (code, _, err) = himha(&[
         "replay",
         "--config",
-        p(&root().join("config/sim.toml")),
+        p(&root().join("config/stub.toml")),
         "--frames",
         p(&f),
         "--out",
@@ -322,7 +322,7 @@ fn a_missing_onnx_runtime_says_what_to_do() {
         .args([
             "replay",
             "--config",
-            p(&root().join("config/sim.toml")),
+            p(&root().join("config/stub.toml")),
             "--frames",
             p(&f),
         ])
@@ -351,7 +351,7 @@ fn himha_plant_answers_commands_as_the_robot_would() {
         .args([
             "plant",
             "--config",
-            p(&root().join("config/sim.toml")),
+            p(&root().join("config/stub.toml")),
             "--bind",
             &addr,
         ])

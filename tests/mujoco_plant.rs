@@ -458,7 +458,7 @@ fn a_bad_scene_is_refused_by_name() {
         &[
             "plant",
             "--config",
-            "config/sim.toml",
+            "config/stub.toml",
             "--physics",
             "mujoco",
             "--scene",

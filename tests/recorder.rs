@@ -39,7 +39,7 @@ fn instance(tag: &str) -> String {
 }
 
 fn config(instance: &str, plant: &PlantHandle) -> Config {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim.toml");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/stub.toml");
     let mut cfg = Config::load(&path).unwrap();
     cfg.robot.address = plant.addr();
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();

@@ -52,10 +52,10 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// config/sim.toml on loopback, with a quick stand, a short lease and a loop that tolerates
+/// config/stub.toml on loopback, with a quick stand, a short lease and a loop that tolerates
 /// a busy test machine (the supervisor is not what these tests are about).
 fn test_config(listen: &str) -> Config {
-    let mut cfg = Config::load(&repo().join("config/sim.toml")).unwrap();
+    let mut cfg = Config::load(&repo().join("config/stub.toml")).unwrap();
     cfg.ipc.instance = unique_instance();
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();
     cfg.modes.stand_duration_s = 0.5;
@@ -961,7 +961,7 @@ fn himha_link_and_himha_uav_as_processes() {
     let mut link = Child(
         Command::new(bin)
             .args(["link", "--config"])
-            .arg(repo().join("config/sim.toml"))
+            .arg(repo().join("config/stub.toml"))
             .args(["--instance", &cfg.ipc.instance, "--zenoh-listen", &endpoint])
             .env("HIMHA_LOG", "warn")
             .stdout(std::process::Stdio::piped())
@@ -970,7 +970,7 @@ fn himha_link_and_himha_uav_as_processes() {
             .unwrap(),
     );
     obs.stand_and_walk(0.0);
-    // The UAV tool refreshes the lease for 3 s; its lease is config/sim.toml's (1 s).
+    // The UAV tool refreshes the lease for 3 s; its lease is config/stub.toml's (1 s).
     let out = Command::new(bin)
         .args([
             "uav",
@@ -992,7 +992,7 @@ fn himha_link_and_himha_uav_as_processes() {
         .collect();
     let summary = &lines.last().unwrap()["summary"];
     assert!(summary["imu"]["count"].as_u64().unwrap() >= 80, "{summary}");
-    // config/sim.toml's stand is tilted 15°: docked, but never calm.
+    // config/stub.toml's stand is tilted 15°: docked, but never calm.
     assert_eq!(summary["last_status"]["mode"], "Docking", "{summary}");
     assert_eq!(summary["robot_ready_seen"], false, "{summary}");
     assert_eq!(summary["ready"], false, "{summary}");

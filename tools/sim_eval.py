@@ -48,13 +48,13 @@ class Sim:
         out.mkdir(parents=True, exist_ok=True)
         self.instance = f"eval{os.getpid()}{abs(hash(scene)) % 10000}"
         text = (REPO / "config" / "sim.toml").read_text()
-        text = text.replace('"../policies/himha_test.onnx"', json.dumps(str(policy.resolve())))
+        text = text.replace('"../policies/himha_aliengo.onnx"', json.dumps(str(policy.resolve())))
         text = text.replace('"../assets/aliengo/aliengo.xml"',
                             json.dumps(str(REPO / "assets" / "aliengo" / "aliengo.xml")))
         text = text.replace('"../recordings"', json.dumps(str(out / "recordings")))
         text = text.replace("enabled = false                   # `himha record",
                             "enabled = true                    # `himha record")
-        assert "enabled = true " in text, "config/sim.toml's [record] line changed"
+        assert "enabled = true " in text, "config/stub.toml's [record] line changed"
         (out / "sim.toml").write_text(text)
         self.summary = out / "summary.json"
         self.log = open(out / "sim.log", "w")

@@ -221,7 +221,8 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
     };
     let (mut next_lease_at, mut undocked) = (dock_at, false);
     let mut t = walk_at;
-    while t + 0.1 < walk_until {
+    // The last renewal holds the command to `walk_until` itself.
+    while t + 0.2 < walk_until {
         t += 0.1;
         at(t);
         let renew = walk(kind::WALK_RENEW, walk_until - t);

@@ -34,7 +34,7 @@ IMU_KEY = "quadruped/imu"
 VELOCITY_KEY = "quadruped/velocity"
 STATUS_KEY = "quadruped/docking/status"
 REQUEST_KEY = "quadruped/docking/request"
-TILT_PITCH_DEG = 15.0  # config/sim.toml's stand
+TILT_PITCH_DEG = 15.0  # config/stub.toml's stand
 
 
 def free_port(kind=socket.SOCK_STREAM):
