@@ -698,9 +698,11 @@ fn a_non_finite_state_frame_trips_at_once_as_bad_state() {
 
 #[test]
 fn power_protect_trips_the_running_service_to_damping() {
-    // A low limit the stand-up ramp exceeds: Σ|τ·dq| above 10 W for more than 5 ticks.
+    // A low limit a quick stand-up ramp exceeds: Σ|τ·dq| above 10 W for more than 5 ticks. (A
+    // 2 s ramp on the stub plant peaks at about 5 W on a quiet machine; 0.5 s, well above 10 W.)
     let s = start(Setup {
         extra_safety: "power_limit_w = 10.0\npower_trip_count = 5\n",
+        extra_toml: "[modes]\nstand_duration_s = 0.5\n",
         ..Setup::default()
     });
     s.ok(&["stand"]);
