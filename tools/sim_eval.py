@@ -135,37 +135,37 @@ def falls(summary):
             "estimate_rms_mps": summary["velocity_estimate_error"]["rms_mps"]}
 
 
-def flat_forward(args, out):
-    s = Sim(args.himha, args.policy, "flat", 40.0, out)
+def flat_walk(args, out, duration_s, *walk):
+    """Stands up on flat ground, runs one foreground `himha walk`, and returns the ground truth
+    of the walk (less its first `--settle` seconds), the walk's exit code, its length and the
+    run's summary."""
+    s = Sim(args.himha, args.policy, "flat", duration_s, out)
     s.stand()
     t_walk = time.time()
-    walk = s.cli("walk", "--vx", "0.5", "--for", "20")
+    code = s.cli("walk", *walk).returncode
     t_end = time.time()
     summary = s.finish()
     truth, _, _ = read_recording(out / "recordings")
     w = window(truth, t_walk + args.settle, t_end)
     assert w, "no ground truth recorded while walking"
+    return w, code, t_end - t_walk, summary
+
+
+def flat_forward(args, out):
+    w, code, walk_s, summary = flat_walk(args, out, 40.0, "--vx", "0.5", "--for", "20")
     vx = (w[-1]["pos_m"][0] - w[0]["pos_m"][0]) / (w[-1]["sim_time_s"] - w[0]["sim_time_s"])
-    return {"command_mps": 0.5, "walk_s": round(t_end - t_walk, 2),
-            "walk_exit": walk.returncode, "mean_forward_speed_mps": vx,
+    return {"command_mps": 0.5, "walk_s": round(walk_s, 2), "walk_exit": code,
+            "mean_forward_speed_mps": vx,
             "mean_vel_body_x_mps": float(np.mean([v["vel_body_mps"][0] for v in w])),
             "mean_height_m": float(np.mean([v["height_m"] for v in w])),
             "max_tilt_deg": math.degrees(max(v["tilt_rad"] for v in w)), **falls(summary)}
 
 
 def flat_yaw(args, out):
-    s = Sim(args.himha, args.policy, "flat", 30.0, out)
-    s.stand()
-    t_walk = time.time()
-    walk = s.cli("walk", "--wz", "0.5", "--for", "10")
-    t_end = time.time()
-    summary = s.finish()
-    truth, _, _ = read_recording(out / "recordings")
-    w = window(truth, t_walk + args.settle, t_end)
-    assert w, "no ground truth recorded while turning"
+    w, code, _, summary = flat_walk(args, out, 30.0, "--wz", "0.5", "--for", "10")
     yaw = np.unwrap([v["rpy_rad"][2] for v in w])
     rate = (yaw[-1] - yaw[0]) / (w[-1]["sim_time_s"] - w[0]["sim_time_s"])
-    return {"command_radps": 0.5, "walk_exit": walk.returncode, "mean_yaw_rate_radps": float(rate),
+    return {"command_radps": 0.5, "walk_exit": code, "mean_yaw_rate_radps": float(rate),
             "max_tilt_deg": math.degrees(max(v["tilt_rad"] for v in w)), **falls(summary)}
 
 
