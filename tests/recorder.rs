@@ -65,7 +65,11 @@ fn drive(instance: &str) {
                 args,
             },
         ) {
-            Ok(_) => return,
+            // Walking and docking wait for the stand-up to finish, which a loaded machine
+            // (a loop held back, skipping periods) can make later than planned.
+            Ok(r) if r.accepted != 0 || k == kind::STAND => return,
+            Ok(r) if Instant::now() > deadline => panic!("refused: {}", r.text()),
+            Ok(_) => std::thread::sleep(Duration::from_millis(50)),
             Err(e) if Instant::now() > deadline => panic!("service did not answer: {e}"),
             Err(_) => std::thread::sleep(Duration::from_millis(20)),
         }

@@ -84,14 +84,16 @@ const STATE_BUFFER: usize = 512;
 const MAX_SUBSCRIBERS: usize = 8;
 const MAX_CLIENTS: usize = 16;
 
-/// The publishing side, for the service itself.
-pub fn state_publisher(
+/// A publisher of `T` on `name` that never waits: a late subscriber gets the newest sample, a
+/// slow one loses its oldest (safe overflow). `what` names the service in errors.
+fn latest_publisher<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
-    instance: &str,
-) -> Result<StatePublisher, IpcError> {
+    name: &ServiceName,
+    what: [&'static str; 2],
+) -> Result<Publisher<ipc::Service, T, ()>, IpcError> {
     let svc = node
-        .service_builder(&state_name(instance)?)
-        .publish_subscribe::<LocoState>()
+        .service_builder(name)
+        .publish_subscribe::<T>()
         .history_size(STATE_HISTORY)
         .subscriber_max_buffer_size(STATE_BUFFER)
         .subscriber_max_borrowed_samples(4)
@@ -99,12 +101,44 @@ pub fn state_publisher(
         .max_publishers(1)
         .max_subscribers(MAX_SUBSCRIBERS)
         .open_or_create()
-        .map_err(iox("state service"))?;
+        .map_err(iox(what[0]))?;
     svc.publisher_builder()
         .backpressure_strategy(BackpressureStrategy::DiscardData)
         .max_loaned_samples(2)
         .create()
-        .map_err(iox("state publisher"))
+        .map_err(iox(what[1]))
+}
+
+/// A subscriber to `T` on `name` keeping `buffer` samples (oldest dropped); `Ok(None)` while
+/// nobody has created the service.
+fn latest_subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &ServiceName,
+    buffer: usize,
+    what: [&'static str; 2],
+) -> Result<Option<Subscriber<ipc::Service, T, ()>>, IpcError> {
+    let svc = match node.service_builder(name).publish_subscribe::<T>().open() {
+        Ok(svc) => svc,
+        Err(PublishSubscribeOpenError::DoesNotExist) => return Ok(None),
+        Err(e) => return Err(iox(what[0])(e)),
+    };
+    svc.subscriber_builder()
+        .buffer_size(buffer.clamp(1, STATE_BUFFER))
+        .create()
+        .map(Some)
+        .map_err(iox(what[1]))
+}
+
+/// The publishing side, for the service itself.
+pub fn state_publisher(
+    node: &Node<ipc::Service>,
+    instance: &str,
+) -> Result<StatePublisher, IpcError> {
+    latest_publisher(
+        node,
+        &state_name(instance)?,
+        ["state service", "state publisher"],
+    )
 }
 
 /// A subscriber to the state of a running service (`buffer` samples kept, oldest dropped).
@@ -113,21 +147,13 @@ pub fn state_subscriber(
     instance: &str,
     buffer: usize,
 ) -> Result<StateSubscriber, IpcError> {
-    let svc = match node
-        .service_builder(&state_name(instance)?)
-        .publish_subscribe::<LocoState>()
-        .open()
-    {
-        Ok(svc) => svc,
-        Err(PublishSubscribeOpenError::DoesNotExist) => {
-            return Err(IpcError::NoService(instance.to_owned()));
-        }
-        Err(e) => return Err(iox("open state service")(e)),
-    };
-    svc.subscriber_builder()
-        .buffer_size(buffer.clamp(1, STATE_BUFFER))
-        .create()
-        .map_err(iox("state subscriber"))
+    latest_subscriber(
+        node,
+        &state_name(instance)?,
+        buffer,
+        ["open state service", "state subscriber"],
+    )?
+    .ok_or_else(|| IpcError::NoService(instance.to_owned()))
 }
 
 fn truth_name(instance: &str) -> Result<ServiceName, IpcError> {
@@ -139,22 +165,11 @@ pub fn truth_publisher(
     node: &Node<ipc::Service>,
     instance: &str,
 ) -> Result<TruthPublisher, IpcError> {
-    let svc = node
-        .service_builder(&truth_name(instance)?)
-        .publish_subscribe::<PlantTruth>()
-        .history_size(STATE_HISTORY)
-        .subscriber_max_buffer_size(STATE_BUFFER)
-        .subscriber_max_borrowed_samples(4)
-        .enable_safe_overflow(true)
-        .max_publishers(1)
-        .max_subscribers(MAX_SUBSCRIBERS)
-        .open_or_create()
-        .map_err(iox("truth service"))?;
-    svc.publisher_builder()
-        .backpressure_strategy(BackpressureStrategy::DiscardData)
-        .max_loaned_samples(2)
-        .create()
-        .map_err(iox("truth publisher"))
+    latest_publisher(
+        node,
+        &truth_name(instance)?,
+        ["truth service", "truth publisher"],
+    )
 }
 
 /// A subscriber to a plant's ground truth; `Ok(None)` while no plant publishes one.
@@ -163,20 +178,12 @@ pub fn truth_subscriber(
     instance: &str,
     buffer: usize,
 ) -> Result<Option<TruthSubscriber>, IpcError> {
-    let svc = match node
-        .service_builder(&truth_name(instance)?)
-        .publish_subscribe::<PlantTruth>()
-        .open()
-    {
-        Ok(svc) => svc,
-        Err(PublishSubscribeOpenError::DoesNotExist) => return Ok(None),
-        Err(e) => return Err(iox("open truth service")(e)),
-    };
-    svc.subscriber_builder()
-        .buffer_size(buffer.clamp(1, STATE_BUFFER))
-        .create()
-        .map(Some)
-        .map_err(iox("truth subscriber"))
+    latest_subscriber(
+        node,
+        &truth_name(instance)?,
+        buffer,
+        ["open truth service", "truth subscriber"],
+    )
 }
 
 /// The serving side of the command service.
