@@ -9,11 +9,13 @@
      itself on every physics step; a trainer may turn them into PD servos at load time.
      Terrain geoms added by a scene should use class "terrain" (priority 1), so the ground's
      friction is the one that counts in a foot contact.
-     Friction cones are elliptic with impratio 10: with the default pyramidal cones a robot
-     standing still on a 15 degree incline (friction 1.0) crept downhill by 2-3 cm/s. -->
+     Friction cones are elliptic: with the default pyramidal cones a robot standing still on a
+     15 degree incline (friction 1.0) crept downhill by 2-3 cm/s, with elliptic ones by under
+     1 mm/s. impratio stays 1: at 10 the trainer's 5 ms step (PD servos) no longer simulated the
+     same gait (a policy that walks at 1 ms fell there at once). -->
 <mujoco model="aliengo">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.001" integrator="implicitfast" solver="Newton" iterations="20" ls_iterations="20" cone="elliptic" impratio="10"/>
+  <option timestep="0.001" integrator="implicitfast" solver="Newton" iterations="20" ls_iterations="20" cone="elliptic"/>
   <size memory="4M"/>
 
   <default>
