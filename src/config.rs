@@ -153,6 +153,15 @@ pub struct ModesConfig {
     pub stand_duration_s: f32,
     pub stand_kp: f32,
     pub stand_kd: f32,
+    /// StandUp and SitDown add the joint torques that carry the robot's weight on its four feet
+    /// (from the IMU's attitude and the measured pose), blended in over the stand-up and out
+    /// over the sit-down, so the stand holds the default pose instead of sagging off it: level
+    /// on a slope. False on a test stand, where the feet carry nothing.
+    pub stand_feedforward: bool,
+    /// The weight the feed-forward carries: the robot with whatever it holds.
+    pub stand_mass_kg: f32,
+    /// Its centre of mass in the trunk frame (x forward, y left, z up).
+    pub stand_com_m: [f32; 3],
     /// SitDown: time to interpolate to the sitting pose, then damping.
     pub sit_duration_s: f32,
     pub sit_pose_rad: PerJoint,
@@ -511,6 +520,9 @@ impl Default for ModesConfig {
             stand_duration_s: 2.0,
             stand_kp: 80.0,
             stand_kd: 3.0,
+            stand_feedforward: true,
+            stand_mass_kg: 24.9,
+            stand_com_m: [0.0, 0.0, -0.015],
             sit_duration_s: 2.0,
             sit_pose_rad: PerJoint::new(0.0, 1.2, -2.6),
             damping_kd: 3.0,
@@ -836,6 +848,10 @@ impl Config {
         );
         p.range("modes.stand_kp", m.stand_kp as f64, 1.0, 200.0);
         p.range("modes.stand_kd", m.stand_kd as f64, 0.0, 20.0);
+        p.range("modes.stand_mass_kg", m.stand_mass_kg as f64, 5.0, 100.0);
+        for (k, c) in m.stand_com_m.iter().enumerate() {
+            p.range(&format!("modes.stand_com_m[{k}]"), *c as f64, -0.2, 0.2);
+        }
         p.range("modes.sit_duration_s", m.sit_duration_s as f64, 0.2, 30.0);
         p.range("modes.damping_kd", m.damping_kd as f64, 0.1, 20.0);
 

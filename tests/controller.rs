@@ -30,6 +30,7 @@ fn controller() -> Controller<OnnxPolicy> {
 
 fn standing() -> LowState {
     let mut st = LowState::default();
+    st.imu.quaternion_wxyz = [1.0, 0.0, 0.0, 0.0];
     for (i, m) in st.motors[..12].iter_mut().enumerate() {
         m.q_rad = [0.0, 0.8, -1.5][i % 3];
     }
@@ -502,6 +503,56 @@ fn sitting_down_starts_from_the_target_being_held() {
 }
 
 #[test]
+fn the_stand_carries_the_weight_blended_in_over_the_stand_up_and_out_over_the_sit() {
+    let calf_ff = |f: &himha::control::SafeCmd| [2, 5, 8, 11].map(|i| f.frame().motors[i].tau_nm);
+    let mut c = controller();
+    let st = standing();
+    accepted(&mut c, &st, Request::Stand);
+    // From lying the feet carry nothing yet: the feed-forward starts at zero ...
+    let first = c.tick(&input(&st));
+    assert!(
+        calf_ff(&first).iter().all(|t| t.abs() < 0.01),
+        "{:?}",
+        calf_ff(&first)
+    );
+    // ... and carries the whole weight once up: about 60 N a foot, 10 N·m a calf.
+    let mut last = first;
+    for _ in 0..1000 {
+        last = c.tick(&input(&st));
+    }
+    assert!(
+        calf_ff(&last).iter().all(|t| (5.0..15.0).contains(t)),
+        "{:?}",
+        calf_ff(&last)
+    );
+    // Sitting down hands the weight back to the ground smoothly, ending in Damping.
+    accepted(&mut c, &st, Request::Sit);
+    let sit = c.tick(&input(&st));
+    for k in 0..4 {
+        assert!((calf_ff(&sit)[k] - calf_ff(&last)[k]).abs() < 0.1);
+    }
+    let mut frames = Vec::new();
+    while c.mode() == Mode::SitDown {
+        frames.push(c.tick(&input(&st)));
+    }
+    let steps = frames
+        .windows(2)
+        .map(|w| (calf_ff(&w[1])[0] - calf_ff(&w[0])[0]).abs());
+    assert!(
+        steps.fold(0.0, f32::max) < 0.05,
+        "no jump in the feed-forward"
+    );
+    assert!(calf_ff(&frames[frames.len() - 2])[0].abs() < 0.01);
+
+    // Off (a robot on a test stand): no feed-forward at all.
+    let mut cfg = config();
+    cfg.modes.stand_feedforward = false;
+    let mut c = controller_with(&cfg);
+    stood(&mut c, &st);
+    assert!(calf_ff(&c.tick(&input(&st))).iter().all(|t| *t == 0.0));
+}
+
+#[test]
 fn motor_side_targets_never_ask_for_more_than_the_torque_limit() {
     let mut cfg = config();
     cfg.policy.pd = PdMode::Motor;
@@ -510,8 +561,8 @@ fn motor_side_targets_never_ask_for_more_than_the_torque_limit() {
         for i in 0..12 {
             let m = &f.frame().motors[i];
             assert_eq!(m.mode, MODE_SERVO);
-            let asked =
-                m.kp * (m.q_rad - st.motors[i].q_rad).abs() + m.kd * st.motors[i].dq_radps.abs();
+            let asked = (m.tau_nm + m.kp * (m.q_rad - st.motors[i].q_rad)).abs()
+                + m.kd * st.motors[i].dq_radps.abs();
             assert!(
                 asked <= tau_max[i] + 1e-3,
                 "{what}: joint {i} asks {asked} N·m"

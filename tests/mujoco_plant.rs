@@ -203,7 +203,8 @@ fn stand_up_from_lying_damping_sinks_without_a_jump_and_sit_lays_it_down() {
     let standing = s.watch(Duration::from_millis(1000));
     let h = standing.last().unwrap().height_m;
     println!("standing: base height {h:.3} m");
-    assert!((0.32..0.39).contains(&h), "standing height {h}");
+    // The feed-forward carries the weight: the default pose's own height (0.39 m), not a sag.
+    assert!((0.37..0.41).contains(&h), "standing height {h}");
     let spread =
         max_by(&standing, |t| t.height_m) - standing.iter().map(|t| t.height_m).fold(1.0, f64::min);
     assert!(spread < 0.02, "still moving: {spread} m");
@@ -305,9 +306,9 @@ fn on_a_15_degree_slope_the_imu_reads_the_slope_and_the_trunk() {
         (pitch - slope).abs() < 1f64.to_radians(),
         "IMU pitch {pitch}"
     );
-    // Standing at the stand gains (Kp 80): the rear legs carry about 2.5 times the front
-    // legs' load and sag, so the trunk pitches up beyond the slope; the IMU reads what the
-    // trunk does.
+    // Standing: the stand's feed-forward carries the weight the rear legs take (about twice
+    // the front legs'), so the default pose holds and the trunk stands parallel to the
+    // incline. (Without it, at Kp 80, the rear legs sag and the trunk pitches ~17° more.)
     s.stand();
     std::thread::sleep(Duration::from_millis(1000));
     let v = s.must_status();
@@ -321,10 +322,12 @@ fn on_a_15_degree_slope_the_imu_reads_the_slope_and_the_trunk() {
     );
     assert!((pitch - t.rpy_rad[1]).abs() < 0.5f64.to_radians());
     assert!(
-        pitch < slope + 1f64.to_radians(),
-        "nose up at least the slope: {pitch}"
+        (pitch - slope).abs() < 1f64.to_radians(),
+        "standing, the IMU pitch reads the slope: {:.2}°",
+        pitch.to_degrees()
     );
-    assert!(pitch > -0.8, "no trip expected: {pitch}");
+    assert!(t.height_m > 0.3, "standing, not lying: {t:?}");
+    assert_eq!(v["mode"], "StandUp");
     assert_eq!(v["trips"], 0, "{v}");
 }
 

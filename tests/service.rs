@@ -44,6 +44,8 @@ struct Setup {
     extra_policy: &'static str,
     /// Lines added to the `[safety]` section.
     extra_safety: &'static str,
+    /// Lines added to the `[modes]` section.
+    extra_modes: &'static str,
     /// Further sections.
     extra_toml: &'static str,
 }
@@ -57,6 +59,7 @@ impl Default for Setup {
             extra_args: Vec::new(),
             extra_policy: "",
             extra_safety: "",
+            extra_modes: "",
             extra_toml: "",
         }
     }
@@ -71,12 +74,14 @@ fn start(setup: Setup) -> Service {
     std::fs::write(
         &cfg,
         format!(
+            // The stub hangs on a test stand: no weight for the stand's feed-forward to carry.
             "[policy]\nmodel = {:?}\n{}\n[safety]\nsilence_timeout_ms = {}\n{}\n\
-             [link]\nenabled = false\n{}",
+             [link]\nenabled = false\n[modes]\nstand_feedforward = false\n{}{}",
             setup.model,
             setup.extra_policy,
             setup.silence_timeout_ms,
             setup.extra_safety,
+            setup.extra_modes,
             setup.extra_toml
         ),
     )
@@ -702,7 +707,7 @@ fn power_protect_trips_the_running_service_to_damping() {
     // 2 s ramp on the stub plant peaks at about 5 W on a quiet machine; 0.5 s, well above 10 W.)
     let s = start(Setup {
         extra_safety: "power_limit_w = 10.0\npower_trip_count = 5\n",
-        extra_toml: "[modes]\nstand_duration_s = 0.5\n",
+        extra_modes: "stand_duration_s = 0.5\n",
         ..Setup::default()
     });
     s.ok(&["stand"]);

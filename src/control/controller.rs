@@ -14,6 +14,7 @@ use std::fmt;
 use crate::config::{Config, PdMode};
 use crate::control::pd::{JointLimits, pd_torques, torque_limited_targets};
 use crate::control::policy_step::{InferError, PolicyEngine, PolicyRunner};
+use crate::control::stance::Stance;
 pub use crate::control::supervisor::BadFrame;
 pub use crate::control::supervisor::ClearRefusal;
 use crate::control::supervisor::{SafeCmd, Scope, Supervisor, Trip, TripCause};
@@ -211,22 +212,33 @@ pub struct TickInput<'a> {
     pub bad_frame: Option<BadFrame>,
 }
 
-/// A linear ramp of joint targets over a number of ticks.
+/// A smooth ramp of joint targets, and of the share of the weight the feed-forward carries
+/// (0: none, 1: all), over a number of ticks.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 struct Ramp {
     from: Sdk<f32>,
     to: Sdk<f32>,
+    load_from: f32,
+    load_to: f32,
     ticks: u64,
 }
 
 impl Ramp {
-    fn at(&self, tick: u64) -> Sdk<f32> {
+    /// Smoothstep progress: zero velocity at both ends.
+    fn progress(&self, tick: u64) -> f32 {
         let s = (tick as f32 / self.ticks.max(1) as f32).min(1.0);
-        // Smoothstep: zero velocity at both ends.
-        let s = s * s * (3.0 - 2.0 * s);
+        s * s * (3.0 - 2.0 * s)
+    }
+
+    fn at(&self, tick: u64) -> Sdk<f32> {
+        let s = self.progress(tick);
         Sdk(std::array::from_fn(|i| {
             self.from.0[i] + (self.to.0[i] - self.from.0[i]) * s
         }))
+    }
+
+    fn load_at(&self, tick: u64) -> f32 {
+        self.load_from + (self.load_to - self.load_from) * self.progress(tick)
     }
 }
 
@@ -242,6 +254,8 @@ pub struct Controller<E> {
     kd: f32,
     stand_kp: f32,
     stand_kd: f32,
+    /// The stand's weight-carrying feed-forward (`modes.stand_feedforward`), if on.
+    stance: Option<Stance>,
     stand_ticks: u64,
     sit_ticks: u64,
     default_pose: Sdk<f32>,
@@ -298,6 +312,10 @@ impl<E: PolicyEngine> Controller<E> {
             kd: contract.kd,
             stand_kp: cfg.modes.stand_kp,
             stand_kd: cfg.modes.stand_kd,
+            stance: cfg.modes.stand_feedforward.then_some(Stance {
+                mass_kg: cfg.modes.stand_mass_kg,
+                com_m: cfg.modes.stand_com_m,
+            }),
             stand_ticks: ticks(cfg.modes.stand_duration_s),
             sit_ticks: ticks(cfg.modes.sit_duration_s),
             default_pose,
@@ -379,10 +397,28 @@ impl<E: PolicyEngine> Controller<E> {
         self.velocity_until = self.tick;
     }
 
-    /// Starts a StandUp or SitDown ramp to `to` from `from`.
-    fn start_ramp(&mut self, mode: Mode, from: Sdk<f32>, to: Sdk<f32>, ticks: u64) {
-        self.ramp = Ramp { from, to, ticks };
+    /// Starts a StandUp or SitDown ramp to `to` from `from`, the feed-forward's share of the
+    /// weight going from `load_from` to `load_to`.
+    fn start_ramp(&mut self, mode: Mode, from: Sdk<f32>, to: Sdk<f32>, load: [f32; 2], ticks: u64) {
+        let [load_from, load_to] = load;
+        self.ramp = Ramp {
+            from,
+            to,
+            load_from,
+            load_to,
+            ticks,
+        };
         self.enter(mode);
+    }
+
+    /// The share of the weight the feed-forward carries now (a walking robot stands on its
+    /// feet: all of it).
+    fn load_now(&self) -> f32 {
+        match self.mode {
+            Mode::StandUp | Mode::SitDown => self.ramp.load_at(self.mode_ticks),
+            Mode::Locomotion | Mode::Docking => 1.0,
+            Mode::Passive | Mode::Damping => 0.0,
+        }
     }
 
     /// Ticks in `s` seconds (NaN and negative: none), at most `cap`.
@@ -431,14 +467,14 @@ impl<E: PolicyEngine> Controller<E> {
                 match self.mode {
                     Mode::Passive | Mode::Damping => {
                         let (to, ticks) = (self.default_pose, self.stand_ticks);
-                        self.start_ramp(Mode::StandUp, q, to, ticks);
+                        self.start_ramp(Mode::StandUp, q, to, [0.0, 1.0], ticks);
                         Ok(())
                     }
                     // From walking: back to a still stand at the default pose, from the
                     // target last sent so the holding torque carries on.
                     Mode::Locomotion | Mode::Docking => {
                         let (to, ticks) = (self.default_pose, self.stand_ticks / 4);
-                        self.start_ramp(Mode::StandUp, self.q_sent, to, ticks);
+                        self.start_ramp(Mode::StandUp, self.q_sent, to, [1.0, 1.0], ticks);
                         Ok(())
                     }
                     Mode::StandUp => Ok(()),
@@ -512,7 +548,8 @@ impl<E: PolicyEngine> Controller<E> {
                     // must not drop in one step.
                     Mode::StandUp | Mode::Locomotion | Mode::Docking => {
                         let (to, ticks) = (self.sit_pose, self.sit_ticks);
-                        self.start_ramp(Mode::SitDown, self.q_sent, to, ticks);
+                        let load = [self.load_now(), 0.0];
+                        self.start_ramp(Mode::SitDown, self.q_sent, to, load, ticks);
                         Ok(())
                     }
                     Mode::SitDown => Ok(()),
@@ -555,7 +592,8 @@ impl<E: PolicyEngine> Controller<E> {
             Mode::Damping => self.proposal = *self.supervisor.damping().frame(),
             Mode::StandUp | Mode::SitDown => {
                 self.q_target = self.ramp.at(self.mode_ticks);
-                self.motor_pd(st, self.stand_kp, self.stand_kd);
+                let tau_ff = self.stance_feedforward(st);
+                self.motor_pd(st, self.stand_kp, self.stand_kd, &tau_ff);
                 if self.mode == Mode::SitDown && self.ramp_done() {
                     self.enter(Mode::Damping);
                 }
@@ -582,7 +620,7 @@ impl<E: PolicyEngine> Controller<E> {
                             self.proposal.motors[i] = MotorCmd::torque(tau.0[i]);
                         }
                     }
-                    PdMode::Motor => self.motor_pd(st, self.kp, self.kd),
+                    PdMode::Motor => self.motor_pd(st, self.kp, self.kd, &Sdk::default()),
                 }
             }
         }
@@ -594,16 +632,31 @@ impl<E: PolicyEngine> Controller<E> {
         self.policy_ticks = 0;
     }
 
-    /// Targets and gains for the motor drivers; each target limited so the drive cannot be
-    /// asked for more than the torque limit.
-    fn motor_pd(&mut self, st: &LowState, kp: f32, kd: f32) {
-        self.tau_cmd = Sdk::default();
+    /// The stand's feed-forward: the weight-carrying torques times the ramp's share of the
+    /// weight; none when it is off or the attitude is unusable (the supervisor judges that).
+    fn stance_feedforward(&self, st: &LowState) -> Sdk<f32> {
+        let load = self.ramp.load_at(self.mode_ticks);
+        match self.stance {
+            Some(stance) if load > 0.0 => stance
+                .torques(&measured_q(st), st.imu.quaternion_wxyz)
+                .map_or(Sdk::default(), |tau| {
+                    self.limits.clamp_tau(&Sdk(tau.0.map(|t| t * load)))
+                }),
+            _ => Sdk::default(),
+        }
+    }
+
+    /// Targets, gains and feed-forward torques for the motor drivers; each target limited so
+    /// the drive cannot be asked for more than the torque limit.
+    fn motor_pd(&mut self, st: &LowState, kp: f32, kd: f32, tau_ff: &Sdk<f32>) {
+        self.tau_cmd = *tau_ff;
         self.q_sent = torque_limited_targets(
             &self.q_target,
             &measured_q(st),
             &measured_dq(st),
             kp,
             kd,
+            tau_ff,
             &self.limits,
         );
         for i in 0..NUM_JOINTS {
@@ -611,7 +664,7 @@ impl<E: PolicyEngine> Controller<E> {
                 mode: MODE_SERVO,
                 q_rad: self.q_sent.0[i],
                 dq_radps: 0.0,
-                tau_nm: 0.0,
+                tau_nm: tau_ff.0[i],
                 kp,
                 kd,
                 reserve: [0; 3],

@@ -7,6 +7,7 @@ pub mod policy_step;
 pub mod rt;
 pub mod service;
 pub mod signals;
+pub mod stance;
 pub mod stats;
 pub mod supervisor;
 

@@ -57,22 +57,26 @@ pub fn targets_from_actions(
 }
 
 /// Motor-side PD targets: each `q_target` moved toward the measured `q` just enough that
-/// `Kp |q_target − q| + Kd |dq|` is at most the joint's torque limit. When damping alone
-/// reaches the limit, the target is the measured position.
+/// `tau_ff + Kp (q_target − q)` stays within the joint's torque limit with `Kd |dq|` to spare
+/// (`tau_ff` within the limits). When damping and feed-forward alone reach the limit, the
+/// target is the measured position.
 pub fn torque_limited_targets(
     q_target: &Sdk<f32>,
     q: &Sdk<f32>,
     dq: &Sdk<f32>,
     kp: f32,
     kd: f32,
+    tau_ff: &Sdk<f32>,
     limits: &JointLimits,
 ) -> Sdk<f32> {
     if kp <= 0.0 {
         return *q_target;
     }
     Sdk(std::array::from_fn(|i| {
-        let band = (limits.tau_max_nm.0[i] - kd * dq.0[i].abs()).max(0.0) / kp;
-        q_target.0[i].clamp(q.0[i] - band, q.0[i] + band)
+        let spare = limits.tau_max_nm.0[i] - kd * dq.0[i].abs();
+        let above = (spare - tau_ff.0[i]).max(0.0) / kp;
+        let below = (spare + tau_ff.0[i]).max(0.0) / kp;
+        q_target.0[i].clamp(q.0[i] - below, q.0[i] + above)
     }))
 }
 
@@ -140,7 +144,8 @@ mod tests {
         let mut dq = Sdk([0.0; 12]);
         dq.0[1] = 5.0; // 3 x 5 = 15 N·m of damping on FR thigh
         let far = Sdk([2.0; 12]);
-        let t = torque_limited_targets(&far, &q, &dq, 80.0, 3.0, &limits);
+        let none = Sdk([0.0; 12]);
+        let t = torque_limited_targets(&far, &q, &dq, 80.0, 3.0, &none, &limits);
         for i in 0..12 {
             let asked = 80.0 * (t.0[i] - q.0[i]).abs() + 3.0 * dq.0[i].abs();
             assert!(asked <= limits.tau_max_nm.0[i] + 1e-4, "joint {i}: {asked}");
@@ -149,12 +154,29 @@ mod tests {
         assert!((t.0[1] - (35.278 - 15.0) / 80.0).abs() < 1e-6);
         let near = Sdk([0.1; 12]);
         assert_eq!(
-            torque_limited_targets(&near, &q, &dq, 80.0, 3.0, &limits).0[0],
+            torque_limited_targets(&near, &q, &dq, 80.0, 3.0, &none, &limits).0[0],
             0.1
         );
         dq.0[0] = 100.0;
-        let t = torque_limited_targets(&far, &q, &dq, 80.0, 3.0, &limits);
+        let t = torque_limited_targets(&far, &q, &dq, 80.0, 3.0, &none, &limits);
         assert_eq!(t.0[0], 0.0, "damping alone saturates: target = measured");
+    }
+
+    #[test]
+    fn feed_forward_leaves_the_pd_only_what_remains_of_the_torque_limit() {
+        let limits = JointLimits::from_config(&JointsConfig::default());
+        let (q, dq) = (Sdk([0.0; 12]), Sdk([0.0; 12]));
+        let tau_ff = Sdk([10.0; 12]);
+        let up = torque_limited_targets(&Sdk([2.0; 12]), &q, &dq, 80.0, 3.0, &tau_ff, &limits);
+        let down = torque_limited_targets(&Sdk([-2.0; 12]), &q, &dq, 80.0, 3.0, &tau_ff, &limits);
+        for i in 0..12 {
+            let max = limits.tau_max_nm.0[i];
+            assert!((10.0 + 80.0 * up.0[i] - max).abs() < 1e-4, "joint {i} up");
+            assert!(
+                (10.0 + 80.0 * down.0[i] + max).abs() < 1e-4,
+                "joint {i} down"
+            );
+        }
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! Everything that touches the Aliengo's low-level protocol.
 
 pub mod joints;
+pub mod kinematics;
 pub mod udp;
 pub mod wire;
