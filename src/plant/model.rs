@@ -9,13 +9,15 @@ use nalgebra::{Rotation3, Vector3};
 use crate::config::PlantConfig;
 use crate::plant::Plant;
 use crate::robot::joints::is_right_leg_sdk;
+use crate::robot::kinematics;
 use crate::robot::wire::{Imu, LowCmd, LowState, MotorState, NUM_JOINTS};
 
 const GRAVITY_MPS2: f64 = 9.81;
-const THIGH_LENGTH_M: f64 = 0.25;
-const HIP_X_M: f64 = 0.2407;
-const HIP_Y_M: f64 = 0.051;
-const THIGH_OFFSET_Y_M: f64 = 0.0868;
+// The leg geometry the controller's kinematics use.
+const THIGH_LENGTH_M: f64 = kinematics::THIGH_LENGTH_M as f64;
+const HIP_X_M: f64 = kinematics::HIP_X_M as f64;
+const HIP_Y_M: f64 = kinematics::HIP_Y_M as f64;
+const THIGH_OFFSET_Y_M: f64 = kinematics::THIGH_OFFSET_Y_M as f64;
 /// Link masses (kg) and centres of mass (m, left-front leg, in the link's own frame).
 const HIP_MASS_KG: f64 = 2.139;
 const HIP_COM_M: [f64; 3] = [-0.02068, 0.01614, -0.00001];
