@@ -11,7 +11,7 @@ keeps each run's recording and summary under DIR/<scenario>/.
 
 - flat_forward: 20 s at vx = 0.5 m/s on flat ground; mean forward speed (world x), falls.
 - flat_yaw: 10 s at wz = 0.5 rad/s; mean yaw rate.
-- slope_dock: walking up a 15 degree slope at 0.3 m/s; D = 1 for 4 s; trunk pitch with D = 0
+- slope_dock: walking up a 15 degree slope (`--slope DEG`) at 0.3 m/s; D = 1 for 4 s; trunk pitch with D = 0
   against the slope, |g_x| and |g_y| from 1 s after D = 1 to its end.
 The first `--settle` seconds (default 2) of each walk are left out of the means (the gait
 starts from a still stand).
@@ -169,7 +169,8 @@ def flat_yaw(args, out):
             "max_tilt_deg": math.degrees(max(v["tilt_rad"] for v in w)), **falls(summary)}
 
 
-def slope_dock(args, out, slope_deg=15.0):
+def slope_dock(args, out):
+    slope_deg = args.slope
     s = Sim(args.himha, args.policy, f"slope:{slope_deg:g}", 40.0, out)
     s.stand()
     t_walk = time.time()
@@ -208,6 +209,7 @@ def main(argv=None):
     ap.add_argument("--himha", type=Path, default=REPO / "target" / "release" / "himha")
     ap.add_argument("--only", default=",".join(SCENARIOS))
     ap.add_argument("--settle", type=float, default=2.0)
+    ap.add_argument("--slope", type=float, default=15.0, help="slope_dock's incline, degrees")
     args = ap.parse_args(argv)
     if not args.himha.exists():
         sys.exit(f"{args.himha} does not exist: build it with `cargo build --release`")
