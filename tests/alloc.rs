@@ -1,5 +1,6 @@
 //! The real-time tick allocates nothing in steady state: a counting global allocator watches the
-//! loop's thread while it walks and docks against the stub plant, policy steps included.
+//! loop's thread while it walks and docks against the stub plant, policy steps and the per-tick
+//! timing (phases, CPU time) included.
 //! (ONNX Runtime's C++ core has its own allocator inside `Run`; that is outside Rust's view.)
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -61,6 +62,7 @@ fn steady_state_ticks_allocate_nothing() {
     let (snap_tx, mut snap_rx) = ring::channel(64);
     let (mut req_tx, req_rx) = ring::channel(8);
     let (rep_tx, mut rep_rx) = ring::channel(8);
+    let (timing_tx, mut timing_rx) = ring::channel(64);
     let mut rt = RtLoop {
         link,
         controller: Controller::new(&cfg, engine, contract),
@@ -68,11 +70,13 @@ fn steady_state_ticks_allocate_nothing() {
         snapshots: snap_tx,
         requests: req_rx,
         replies: rep_tx,
+        timings: timing_tx,
         stop: Arc::new(AtomicBool::new(false)),
         max_ticks: None,
         shutdown_damping_ticks: 500,
     };
     let mut st = LoopState::new(monotonic_ns());
+    let timed_policy_steps = Cell::new(0u64);
     let mut run = |rt: &mut RtLoop<OnnxPolicy>, ticks: u32, watch: bool| -> u64 {
         let before = ALLOCATIONS.load(Ordering::Relaxed);
         for _ in 0..ticks {
@@ -81,6 +85,12 @@ fn steady_state_ticks_allocate_nothing() {
             WATCHED.with(|w| w.set(false));
             // The IPC side, off the watched thread section.
             while snap_rx.pop().is_some() {}
+            while let Some(t) = timing_rx.pop() {
+                let t: himha::control::timing::TickTiming = t;
+                if watch && t.policy && t.phase_ns[himha::control::timing::POLICY] > 0 {
+                    timed_policy_steps.set(timed_policy_steps.get() + 1);
+                }
+            }
             while let Some((_, reply)) = rep_rx.pop() {
                 let r: himha::control::Reply = reply;
                 assert!(r.refused.is_none(), "{r}");
@@ -115,6 +125,11 @@ fn steady_state_ticks_allocate_nothing() {
         "policy steps ran"
     );
     assert_eq!(walking, 0, "allocations in 500 walking ticks");
+    assert!(
+        timed_policy_steps.get() >= 45,
+        "the timing saw the policy steps: {}",
+        timed_policy_steps.get()
+    );
 
     req_tx.push((3, Request::DockOn { lease_s: 10.0 })).unwrap();
     let docking = run(&mut rt, 300, true);

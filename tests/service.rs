@@ -798,3 +798,114 @@ fn shutdown_keeps_damping_until_the_legs_rest_then_exits() {
     );
     assert!(child.wait().unwrap().success());
 }
+
+/// Checks one kind of tick's figures: every phase, wall and CPU time present, and the phases'
+/// means adding up to the wall time's (the loop measures them back to back).
+fn check_tick_kind(k: &Value, policy: bool) {
+    let mean = |f: &str| {
+        k[f]["mean_us"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{f}: {k}"))
+    };
+    let phases = [
+        "receive_decode",
+        "supervisor_mode",
+        "policy_step",
+        "encode_send",
+        "snapshot",
+    ];
+    let sum: f64 = phases.iter().map(|p| mean(p)).sum();
+    let wall = mean("wall");
+    assert!(wall > 0.0, "{k}");
+    assert!(
+        (sum - wall).abs() <= 0.02 * wall + 0.05,
+        "phases {sum} vs wall {wall}: {k}"
+    );
+    // Time off the CPU only adds to the wall time.
+    assert!(mean("cpu") <= wall * 1.01 + 0.5, "{k}");
+    assert_eq!(
+        k["policy_step"]["max_us"].as_f64().unwrap() > 0.0,
+        policy,
+        "{k}"
+    );
+}
+
+#[test]
+fn status_shows_where_each_ticks_time_goes() {
+    let s = start(Setup::default());
+    s.walk();
+    s.wait(
+        "a second of timing with policy steps",
+        Duration::from_secs(5),
+        |s| {
+            s.must_status()["timing"]["policy_ticks"]["ticks"]
+                .as_u64()
+                .is_some_and(|n| n >= 20)
+        },
+    );
+    let v = s.must_status();
+    let t = &v["timing"];
+    check_tick_kind(&t["policy_ticks"], true);
+    check_tick_kind(&t["other_ticks"], false);
+    let ticks =
+        t["policy_ticks"]["ticks"].as_u64().unwrap() + t["other_ticks"]["ticks"].as_u64().unwrap();
+    assert_eq!(t["lateness"]["count"].as_u64(), Some(ticks), "{t}");
+    let line = String::from_utf8_lossy(&s.cli(&["status"]).stdout).to_string();
+    assert!(
+        line.contains("time per tick (p50/p99 us): policy ticks wall"),
+        "{line}"
+    );
+}
+
+#[test]
+fn the_sim_summary_says_where_the_time_went_beside_the_machines_floor() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("summary.json");
+    let out = Command::new(BIN)
+        .args(["sim", "--config"])
+        .arg(root().join("config/stub.toml"))
+        .args([
+            "--no-link",
+            "--duration",
+            "6",
+            "--bind",
+            "127.0.0.1:0",
+            "--robot",
+            "127.0.0.1:0",
+        ])
+        .args(["--instance", &format!("simsum-{}", std::process::id())])
+        .arg("--summary-json")
+        .arg(&summary)
+        .env("HIMHA_LOG", "warn")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("machine floor"), "{text}");
+    let v: Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
+    let l = &v["loop"];
+    check_tick_kind(&l["timing"]["policy_ticks"], true);
+    check_tick_kind(&l["timing"]["other_ticks"], false);
+    assert!(
+        l["timing"]["policy_ticks"]["ticks"].as_u64().unwrap() > 50,
+        "{l}"
+    );
+    assert_eq!(l["timing"]["lateness"]["count"], l["ticks"], "{l}");
+    // Six seconds at 500 Hz: too few ticks for a p99.9, so none is claimed.
+    assert!(l["compute"]["p999_us"].is_null(), "{l}");
+    assert!(
+        l["measure_cost"]["thread_cpu_read_ns"].as_f64().unwrap() > 0.0,
+        "{l}"
+    );
+    let floor = &l["floor"];
+    assert!(
+        floor["lateness"]["count"].as_u64().unwrap() > 2000,
+        "{floor}"
+    );
+    assert!(floor["late"].is_u64(), "{floor}");
+}

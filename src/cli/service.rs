@@ -11,6 +11,7 @@ use himha::config::Config;
 use himha::control::TripCause;
 use himha::control::service::{RunSummary, run_service};
 use himha::control::signals;
+use himha::control::timing::{Floor, KindTiming};
 
 use crate::cli::status::mode_name;
 use crate::cli::{Overrides, load_config, options};
@@ -80,6 +81,23 @@ pub fn stop_recorder(recorder: Option<RecorderThread>) {
     }
 }
 
+/// The bare sleeper's lateness beside the loop's.
+pub fn print_floor(f: &Floor, s: &RunSummary) {
+    let n = f.lateness.count.max(1) as f64;
+    let loop_late = 100.0 * s.counters.late_ticks as f64 / s.counters.ticks.max(1) as f64;
+    let floor_late = 100.0 * f.late as f64 / n;
+    println!(
+        "machine floor (a bare thread sleeping to the same deadlines): woke late by {}",
+        f.lateness
+    );
+    println!(
+        "  late (> 10 % of a period): loop {loop_late:.2} %, floor {floor_late:.2} %; woke-late p99: loop {:.0} us, floor {:.0} us ({:.1}x)",
+        s.timing.lateness.p99_us,
+        f.lateness.p99_us,
+        s.timing.lateness.p99_us / f.lateness.p99_us.max(1e-3)
+    );
+}
+
 pub fn print_summary(s: &RunSummary) {
     let c = &s.counters;
     let l = &s.last;
@@ -112,6 +130,22 @@ pub fn print_summary(s: &RunSummary) {
     p("tick compute", &s.compute);
     p("period", &s.period);
     p("|period - nominal|", &s.jitter);
+    p("woke late by", &s.timing.lateness);
+    let kind = |name: &str, k: &KindTiming| {
+        println!("time per tick, {name}:");
+        p("wall", &k.wall);
+        p("loop thread CPU", &k.cpu);
+        println!("  {}", k.line());
+    };
+    kind("policy ticks", &s.timing.policy_ticks);
+    kind("other ticks", &s.timing.other_ticks);
+    let m = &s.measure_cost;
+    println!(
+        "  measuring costs about {:.2} us a tick (monotonic clock read {:.0} ns, thread CPU clock read {:.0} ns)",
+        m.per_tick_ns / 1e3,
+        m.monotonic_read_ns,
+        m.thread_cpu_read_ns
+    );
     println!(
         "robot link: {} datagrams, {} accepted, rejected: {} length, {} level, {} crc, {} non-finite, {} bad quaternion, {} old firmware; {} sent",
         l.datagrams,

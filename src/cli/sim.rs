@@ -13,11 +13,14 @@ use himha::config::{Config, PlantPhysics};
 use himha::control::Mode;
 use himha::control::service::run_service;
 use himha::control::signals;
+use himha::control::timing::FloorSleeper;
 use himha::ipc::service::{self as ipcsvc, IpcError};
 use himha::ipc::types::{CommandMsg, kind};
 use himha::plant::{EstimateError, EstimatePairing, PlantOptions, Scene};
 
-use crate::cli::service::{print_summary, start_link, start_recorder, stop_link, stop_recorder};
+use crate::cli::service::{
+    print_floor, print_summary, start_link, start_recorder, stop_link, stop_recorder,
+};
 use crate::cli::{Overrides, load_config, options};
 
 /// Which plant, on which scene (over the `[plant]` section).
@@ -93,7 +96,10 @@ pub fn sim(
     });
     let link = start_link(&cfg)?;
     let recorder = start_recorder(&cfg)?;
+    // The machine's own wake-up lateness beside the loop, so the loop's reads against it.
+    let floor = FloorSleeper::start((1e9 / cfg.control_loop.rate_hz) as u64)?;
     let summary = run_service(&cfg, opts);
+    let floor = floor.finish();
     watch_stop.store(true, Ordering::Relaxed);
     stop_link(link);
     stop_recorder(recorder);
@@ -118,6 +124,7 @@ pub fn sim(
         None => None,
     };
     print_summary(&summary);
+    print_floor(&floor, &summary);
     let ps = plant.status();
     println!(
         "plant: {} commands, {} replies; joints now (rad) {:?}",
@@ -144,6 +151,7 @@ pub fn sim(
             &ps,
             truth.as_ref(),
             estimate.as_ref(),
+            Some(&floor),
         );
         std::fs::write(path, serde_json::to_string_pretty(&v)? + "\n")
             .with_context(|| format!("--summary-json {}", path.display()))?;

@@ -5,6 +5,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use serde_json::json;
 
+use himha::control::timing::{TimingSummary, latest_timing};
 use himha::control::{Mode, TripCause, signals};
 use himha::ipc::service::{self as ipcsvc, IpcError};
 use himha::ipc::types::LocoState;
@@ -83,13 +84,40 @@ pub fn status_line(s: &LocoState) -> String {
     )
 }
 
+/// Where the loop's time goes since the service started, in one line.
+pub fn timing_line(t: &TimingSummary) -> String {
+    let (p, o) = (&t.policy_ticks, &t.other_ticks);
+    format!(
+        "time per tick (p50/p99 us): policy ticks wall {:.1}/{:.1} cpu {:.1}/{:.1} (policy step {:.1}/{:.1}); other ticks wall {:.1}/{:.1} cpu {:.1}/{:.1}; woke late {:.1}/{:.1}",
+        p.wall.p50_us,
+        p.wall.p99_us,
+        p.cpu.p50_us,
+        p.cpu.p99_us,
+        p.policy_step.p50_us,
+        p.policy_step.p99_us,
+        o.wall.p50_us,
+        o.wall.p99_us,
+        o.cpu.p50_us,
+        o.cpu.p99_us,
+        t.lateness.p50_us,
+        t.lateness.p99_us,
+    )
+}
+
 pub fn status(instance: &str, as_json: bool, watch: bool) -> Result<i32> {
     if !watch {
         let s = ipcsvc::latest_state(instance, Duration::from_millis(500))?;
+        // Published once a second; a new reader gets the newest at once.
+        let timing = latest_timing(instance, Duration::from_millis(100))?.map(|m| m.summary());
         if as_json {
-            println!("{}", serde_json::to_string_pretty(&state_json(&s))?);
+            let mut v = state_json(&s);
+            v["timing"] = serde_json::to_value(&timing)?;
+            println!("{}", serde_json::to_string_pretty(&v)?);
         } else {
             println!("{}", status_line(&s));
+            if let Some(t) = &timing {
+                println!("{}", timing_line(t));
+            }
         }
         return Ok(0);
     }

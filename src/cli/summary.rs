@@ -6,13 +6,13 @@ use himha::config::Config;
 use himha::control::TripCause;
 use himha::control::service::RunSummary;
 use himha::control::stats::Percentiles;
+use himha::control::timing::Floor;
 use himha::plant::{EstimateErrorSummary, PlantStatus, TruthSummary};
 
 use crate::cli::status::mode_name;
 
 fn pct(p: &Percentiles) -> Value {
-    json!({"count": p.count, "p50_us": p.p50_us, "p99_us": p.p99_us, "p999_us": p.p999_us,
-           "max_us": p.max_us})
+    serde_json::to_value(p).unwrap_or(Value::Null)
 }
 
 pub fn run_json(
@@ -22,6 +22,7 @@ pub fn run_json(
     ps: &PlantStatus,
     truth: Option<&TruthSummary>,
     estimate: Option<&EstimateErrorSummary>,
+    floor: Option<&Floor>,
 ) -> Value {
     let c = &s.counters;
     let l = &s.last;
@@ -65,6 +66,9 @@ pub fn run_json(
             "compute": pct(&s.compute),
             "period": pct(&s.period),
             "jitter": pct(&s.jitter),
+            "timing": s.timing,
+            "measure_cost": s.measure_cost,
+            "floor": floor,
             "realtime_refused": s.realtime_notes,
         },
         "robot_link": {

@@ -14,6 +14,7 @@ use std::fmt;
 use crate::config::{Config, PdMode};
 use crate::control::pd::{JointLimits, pd_torques, torque_limited_targets};
 use crate::control::policy_step::{InferError, PolicyEngine, PolicyRunner};
+use crate::control::rt::monotonic_ns;
 pub use crate::control::supervisor::BadFrame;
 pub use crate::control::supervisor::ClearRefusal;
 use crate::control::supervisor::{SafeCmd, Scope, Supervisor, Trip, TripCause};
@@ -251,6 +252,8 @@ pub struct Controller<E> {
     supervisor: Supervisor,
     policy: PolicyRunner<E>,
     policy_ran: bool,
+    /// Wall time of this tick's policy step, ns (None: no step this tick).
+    policy_step_ns: Option<u64>,
     /// Ticks since the policy history was last reset: the policy runs when it is a multiple of
     /// the decimation, so Locomotion <-> Docking keeps the 50 Hz cadence.
     policy_ticks: u64,
@@ -307,6 +310,7 @@ impl<E: PolicyEngine> Controller<E> {
             supervisor: Supervisor::new(cfg),
             policy: PolicyRunner::new(engine, contract, cfg),
             policy_ran: false,
+            policy_step_ns: None,
             policy_ticks: 0,
             velocity: [0.0; 3],
             velocity_until: 0,
@@ -355,6 +359,12 @@ impl<E: PolicyEngine> Controller<E> {
 
     pub fn policy(&self) -> &PolicyRunner<E> {
         &self.policy
+    }
+
+    /// Wall time of this tick's policy step (observation, network, targets), ns; None if no
+    /// step ran this tick.
+    pub fn policy_step_ns(&self) -> Option<u64> {
+        self.policy_step_ns
     }
 
     fn ramp_done(&self) -> bool {
@@ -525,6 +535,7 @@ impl<E: PolicyEngine> Controller<E> {
     /// One tick: supervise, step the mode, approve the frame.
     pub fn tick(&mut self, input: &TickInput) -> SafeCmd {
         self.policy_ran = false;
+        self.policy_step_ns = None;
         self.lease_ok = self.lease_valid();
         self.supervisor.check(
             self.tick,
@@ -627,7 +638,10 @@ impl<E: PolicyEngine> Controller<E> {
             dq_radps: measured_dq(st),
         };
         let docking = self.mode == Mode::Docking;
-        match self.policy.step(&input, self.command, docking) {
+        let t0 = monotonic_ns();
+        let result = self.policy.step(&input, self.command, docking);
+        self.policy_step_ns = Some(monotonic_ns().saturating_sub(t0));
+        match result {
             Ok(out) => {
                 self.q_target = out.q_target;
                 self.policy_ran = true;

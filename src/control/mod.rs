@@ -9,6 +9,7 @@ pub mod service;
 pub mod signals;
 pub mod stats;
 pub mod supervisor;
+pub mod timing;
 
 pub use controller::{Controller, Mode, Reply, Request, TickInput};
 pub use supervisor::{SafeCmd, Supervisor, TripCause};

@@ -1,12 +1,13 @@
 //! The real-time loop: absolute deadlines, newest state in, one approved frame out, a snapshot
-//! handed to the IPC thread. Nothing here allocates, locks or logs after start-up; the only
-//! system calls are the socket, the clock and the sleep.
+//! handed to the IPC thread, with what each phase of the tick cost. Nothing here allocates,
+//! locks or logs after start-up; the only system calls are the socket, the clocks and the sleep.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::control::controller::{BadFrame, Controller, Reply, Request, TickInput};
 use crate::control::signals;
+use crate::control::timing::{CONTROL, POLICY, RECEIVE, SEND, SNAPSHOT, TickTiming};
 use crate::ipc::ring::{Consumer, Producer};
 use crate::ipc::types::LocoState;
 use crate::policy::PolicyEngine;
@@ -14,7 +15,7 @@ use crate::robot::udp::{Implausible, RobotLink};
 use crate::robot::wire::LOWCMD_LEN;
 
 /// A tick that starts later than this fraction of a period after its deadline is late.
-const LATE_FRACTION: u64 = 10;
+pub(crate) const LATE_FRACTION: u64 = 10;
 
 /// Counters the loop keeps itself.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -26,11 +27,19 @@ pub struct LoopCounters {
     pub snapshots_dropped: u64,
     pub replies_dropped: u64,
     pub max_compute_ns: u64,
+    /// Tick timings the loop could not hand to the IPC thread.
+    pub timings_dropped: u64,
 }
 
 /// Reads CLOCK_MONOTONIC (ns).
 pub fn monotonic_ns() -> u64 {
     clock_ns(libc::CLOCK_MONOTONIC)
+}
+
+/// Reads CLOCK_THREAD_CPUTIME_ID: the CPU time the calling thread has used (ns). A system call
+/// (no vDSO), unlike the monotonic clock.
+pub fn thread_cpu_ns() -> u64 {
+    clock_ns(libc::CLOCK_THREAD_CPUTIME_ID)
 }
 
 /// Reads CLOCK_REALTIME (ns since the Unix epoch).
@@ -49,7 +58,7 @@ fn clock_ns(clock: libc::clockid_t) -> u64 {
 }
 
 /// Sleeps until the absolute monotonic time `deadline_ns`.
-fn sleep_until(deadline_ns: u64) {
+pub(crate) fn sleep_until(deadline_ns: u64) {
     let ts = libc::timespec {
         tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
         tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
@@ -74,6 +83,8 @@ pub struct RtLoop<E> {
     pub snapshots: Producer<LocoState>,
     pub requests: Consumer<(u64, Request)>,
     pub replies: Producer<(u64, Reply)>,
+    /// What each tick cost, for the IPC thread's statistics.
+    pub timings: Producer<TickTiming>,
     pub stop: Arc<AtomicBool>,
     /// Ticks to run at most (None = until stopped).
     pub max_ticks: Option<u64>,
@@ -96,6 +107,8 @@ pub struct LoopState {
     pub stopping_since: Option<u64>,
     /// Monotonic time and kind of the newest state frame refused for its content.
     pub last_bad_frame: Option<(u64, Implausible)>,
+    /// How late the current tick woke after its deadline, ns (set by `run`).
+    pub late_ns: u64,
 }
 
 impl LoopState {
@@ -111,6 +124,7 @@ impl LoopState {
             frame: [0; LOWCMD_LEN],
             stopping_since: None,
             last_bad_frame: None,
+            late_ns: 0,
         }
     }
 }
@@ -147,6 +161,7 @@ impl<E: PolicyEngine> RtLoop<E> {
             {
                 break;
             }
+            st.late_ns = late_by;
             self.tick(&mut st, now);
             deadline += self.period_ns;
         }
@@ -155,6 +170,7 @@ impl<E: PolicyEngine> RtLoop<E> {
 
     /// One tick at monotonic time `now_ns`.
     pub fn tick(&mut self, st: &mut LoopState, now_ns: u64) {
+        let cpu_start_ns = thread_cpu_ns();
         let period_ns = now_ns - st.prev_tick_ns;
         st.prev_tick_ns = now_ns;
         let implausible_before = self.link.stats().implausible();
@@ -177,6 +193,7 @@ impl<E: PolicyEngine> RtLoop<E> {
             .unanswered_since_ns
             .map_or(0.0, |t| (now_ns - t) as f32 * 1e-9);
         let latest = self.link.latest().copied();
+        let t_received = monotonic_ns();
         let input = TickInput {
             state: latest.as_ref(),
             state_age_s,
@@ -190,6 +207,7 @@ impl<E: PolicyEngine> RtLoop<E> {
             }
         }
         let safe = self.controller.tick(&input);
+        let t_controlled = monotonic_ns();
         if safe.frame().encode(&mut st.frame).is_err() {
             // The supervisor approves only finite frames; this is the last line anyway.
             let _ = self
@@ -201,8 +219,9 @@ impl<E: PolicyEngine> RtLoop<E> {
         }
         // A send error (robot not listening yet) is counted by the link; the loop goes on.
         let _ = self.link.send(&st.frame);
+        let t_sent = monotonic_ns();
         if st.last_state_ns.is_some() && st.unanswered_since_ns.is_none() {
-            st.unanswered_since_ns = Some(monotonic_ns());
+            st.unanswered_since_ns = Some(t_sent);
         }
 
         let s = &mut st.snapshot;
@@ -235,6 +254,32 @@ impl<E: PolicyEngine> RtLoop<E> {
         if self.snapshots.push(st.snapshot).is_err() {
             st.counters.snapshots_dropped += 1;
         }
+        let cpu_ns = thread_cpu_ns().saturating_sub(cpu_start_ns);
+        let t_end = monotonic_ns();
+        let policy_ns = self.controller.policy_step_ns();
+        let mut phase_ns = [0; 5];
+        phase_ns[RECEIVE] = t_received.saturating_sub(now_ns);
+        phase_ns[CONTROL] = t_controlled
+            .saturating_sub(t_received)
+            .saturating_sub(policy_ns.unwrap_or(0));
+        phase_ns[POLICY] = policy_ns.unwrap_or(0);
+        phase_ns[SEND] = t_sent.saturating_sub(t_controlled);
+        phase_ns[SNAPSHOT] = t_end.saturating_sub(t_sent);
+        let timing = TickTiming {
+            tick: st.counters.ticks,
+            late_ns: st.late_ns,
+            phase_ns: phase_ns.map(saturate_u32),
+            wall_ns: saturate_u32(t_end.saturating_sub(now_ns)),
+            cpu_ns: saturate_u32(cpu_ns),
+            policy: policy_ns.is_some(),
+        };
+        if self.timings.push(timing).is_err() {
+            st.counters.timings_dropped += 1;
+        }
         st.counters.ticks += 1;
     }
+}
+
+fn saturate_u32(ns: u64) -> u32 {
+    ns.min(u32::MAX as u64) as u32
 }

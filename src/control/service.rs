@@ -8,11 +8,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::time::Duration;
 
+use iceoryx2::port::update_connections::UpdateConnections;
+
 use crate::config::{Config, LoopConfig};
 use crate::control::controller::{Controller, Mode, Reply, Request};
 use crate::control::rt::{LoopCounters, RtLoop};
 use crate::control::stats::{Histogram, Percentiles};
 use crate::control::supervisor::TripCause;
+use crate::control::timing::{
+    MeasureCost, TickStats, TickTiming, TimingMsg, TimingPublisher, TimingSummary, measure_cost,
+    timing_publisher,
+};
 use crate::ipc::ring;
 use crate::ipc::service::{self as ipcsvc, IpcError, PendingCommand};
 use crate::ipc::types::{CommandMsg, LocoState, ReplyMsg, kind};
@@ -57,6 +63,11 @@ pub struct RunSummary {
     pub period: Percentiles,
     /// |period − nominal|.
     pub jitter: Percentiles,
+    /// Where each tick's time went: phases, wall and CPU time, policy ticks apart; wake-up
+    /// lateness.
+    pub timing: TimingSummary,
+    /// What the timing itself costs a tick.
+    pub measure_cost: MeasureCost,
     pub last: LocoState,
     pub events: Vec<String>,
     /// Every mode entered, with the loop time it was entered at (s).
@@ -145,6 +156,7 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
     let (snap_tx, snap_rx) = ring::channel::<LocoState>(1024);
     let (req_tx, req_rx) = ring::channel::<(u64, Request)>(32);
     let (rep_tx, rep_rx) = ring::channel::<(u64, Reply)>(32);
+    let (timing_tx, timing_rx) = ring::channel::<TickTiming>(1024);
     let ipc_stop = Arc::new(AtomicBool::new(false));
 
     // The IPC thread builds its iceoryx2 ports itself (they cannot move between threads).
@@ -157,17 +169,22 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         std::thread::Builder::new()
             .name("himha-ipc".into())
             .spawn(move || {
-                let mut b =
-                    match Bridge::new(&instance, snap_rx, req_tx, rep_rx, lease_s, period_ns) {
-                        Ok(b) => {
-                            let _ = ready_tx.send(Ok(()));
-                            b
-                        }
-                        Err(e) => {
-                            let _ = ready_tx.send(Err(e));
-                            return None;
-                        }
-                    };
+                let queues = Queues {
+                    snapshots: snap_rx,
+                    timings: timing_rx,
+                    requests: req_tx,
+                    replies: rep_rx,
+                };
+                let mut b = match Bridge::new(&instance, queues, lease_s, period_ns) {
+                    Ok(b) => {
+                        let _ = ready_tx.send(Ok(()));
+                        b
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return None;
+                    }
+                };
                 b.run(&stop);
                 Some(b.finish())
             })
@@ -186,6 +203,7 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         snapshots: snap_tx,
         requests: req_rx,
         replies: rep_tx,
+        timings: timing_tx,
         stop: Arc::clone(&opts.stop),
         max_ticks: opts
             .duration
@@ -204,8 +222,10 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
             if fatal {
                 return None;
             }
+            // Measured where the loop runs, with its scheduling.
+            let cost = measure_cost();
             let (counters, _rt) = rt.run();
-            Some(counters)
+            Some((counters, cost))
         })
         .map_err(|e| ServiceError::Thread(e.to_string()))?;
     let (realtime_notes, fatal) = rt_ready_rx
@@ -224,7 +244,8 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
     if fatal {
         return Err(ServiceError::Realtime(realtime_notes.join("; ")));
     }
-    let counters = counters.ok_or_else(|| ServiceError::Thread("loop did not run".into()))?;
+    let (counters, measure_cost) =
+        counters.ok_or_else(|| ServiceError::Thread("loop did not run".into()))?;
     let b = bridged.ok_or_else(|| ServiceError::Thread("IPC thread did not run".into()))?;
     Ok(RunSummary {
         counters,
@@ -232,6 +253,8 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         compute: b.compute.percentiles(),
         period: b.period.percentiles(),
         jitter: b.jitter.percentiles(),
+        timing: b.timing.summary(),
+        measure_cost,
         last: b.last,
         events: b.events,
         modes: b.modes,
@@ -247,6 +270,7 @@ struct Bridged {
     compute: Histogram,
     period: Histogram,
     jitter: Histogram,
+    timing: TickStats,
     last: LocoState,
     events: Vec<String>,
     modes: Vec<(f64, Mode)>,
@@ -254,13 +278,25 @@ struct Bridged {
     requests: u64,
 }
 
+/// The IPC thread's ends of the loop's queues.
+struct Queues {
+    snapshots: ring::Consumer<LocoState>,
+    timings: ring::Consumer<TickTiming>,
+    requests: ring::Producer<(u64, Request)>,
+    replies: ring::Consumer<(u64, Reply)>,
+}
+
 /// The IPC thread: iceoryx2 on one side, the loop's queues on the other.
 struct Bridge {
     instance: String,
     _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
     publisher: ipcsvc::StatePublisher,
+    timing_publisher: TimingPublisher,
+    /// Ticks recorded when the timing was last published.
+    timing_published_at: u64,
     server: ipcsvc::CommandServer,
     snapshots: ring::Consumer<LocoState>,
+    timings: ring::Consumer<TickTiming>,
     requests: ring::Producer<(u64, Request)>,
     replies: ring::Consumer<(u64, Reply)>,
     pending: Vec<(u64, PendingCommand)>,
@@ -278,23 +314,25 @@ const MAX_EVENTS: usize = 500;
 impl Bridge {
     fn new(
         instance: &str,
-        snapshots: ring::Consumer<LocoState>,
-        requests: ring::Producer<(u64, Request)>,
-        replies: ring::Consumer<(u64, Reply)>,
+        queues: Queues,
         default_lease_s: f32,
         period_ns: u64,
     ) -> Result<Bridge, IpcError> {
         let node = ipcsvc::node(instance, "himha_service")?;
         let publisher = ipcsvc::state_publisher(&node, instance)?;
+        let timing_publisher = timing_publisher(&node, instance)?;
         let server = ipcsvc::command_server(&node, instance)?;
         Ok(Bridge {
             instance: instance.to_owned(),
             _node: node,
             publisher,
+            timing_publisher,
+            timing_published_at: 0,
             server,
-            snapshots,
-            requests,
-            replies,
+            snapshots: queues.snapshots,
+            timings: queues.timings,
+            requests: queues.requests,
+            replies: queues.replies,
             pending: Vec::new(),
             next_id: 1,
             default_lease_s,
@@ -303,6 +341,7 @@ impl Bridge {
                 compute: Histogram::default(),
                 period: Histogram::default(),
                 jitter: Histogram::default(),
+                timing: TickStats::default(),
                 last: LocoState::default(),
                 events: Vec::new(),
                 modes: Vec::new(),
@@ -325,6 +364,7 @@ impl Bridge {
         // Whatever the loop produced before it ended.
         self.drain_snapshots();
         self.serve_requests();
+        self.publish_timing();
     }
 
     fn finish(self) -> Bridged {
@@ -421,6 +461,24 @@ impl Bridge {
                 self.publish_errors += 1;
             }
             self.observe(&s);
+        }
+        while let Some(t) = self.timings.pop() {
+            self.out.timing.record(&t);
+        }
+        // A new `himha status` gets the last timing now, not at the next publication.
+        let _ = self.timing_publisher.update_connections();
+        // Once a second: percentiles cost a pass over the histograms.
+        let ticks_per_s = 1_000_000_000 / self.period_ns.max(1);
+        if self.out.timing.ticks() >= self.timing_published_at + ticks_per_s {
+            self.publish_timing();
+        }
+    }
+
+    fn publish_timing(&mut self) {
+        self.timing_published_at = self.out.timing.ticks();
+        let msg = TimingMsg::from_summary(&self.out.timing.summary());
+        if self.timing_publisher.send_copy(msg).is_err() {
+            self.publish_errors += 1;
         }
     }
 
