@@ -60,7 +60,7 @@ fn main() {
         ("step, standing on track:stairs", Scene::TrackStairs),
     ] {
         let mut p = standing(scene);
-        common::bench(name, 2000, 50, || p.step());
+        common::bench(name, common::size(20_000, 2000), || p.step());
         let n = 20_000;
         let t = Instant::now();
         for _ in 0..n {
@@ -77,9 +77,13 @@ fn main() {
         );
     }
     let mut p = standing(Scene::Flat);
-    common::bench("state frame (IMU, joints, feet)", 2000, 50, || {
-        std::hint::black_box(p.state(0));
-    });
+    common::bench(
+        "state frame (IMU, joints, feet)",
+        common::size(100_000, 10_000),
+        || {
+            std::hint::black_box(p.state(0));
+        },
+    );
 
     let seconds: f64 = std::env::var("HIMHA_BENCH_SECONDS")
         .ok()

@@ -1,4 +1,6 @@
-//! Encode and decode time per wire frame.
+//! Encode and decode time per wire frame: percentiles of single calls, each timed on its own
+//! (the clock read's own cost, printed first, is inside every sample).
+//! `HIMHA_BENCH_QUICK=1` for a short check.
 
 mod common;
 
@@ -8,12 +10,17 @@ use himha::robot::wire::{LOWCMD_LEN, LOWSTATE_LEN, LowCmd, LowState, MotorCmd, c
 
 fn main() {
     println!("wire codec on {}", common::machine());
+    let n = common::size(200_000, 20_000);
+    println!(
+        "clock read pair (Instant::now + elapsed), inside every sample: p50 {:.0} ns",
+        common::clock_cost_ns()
+    );
     let mut cmd = LowCmd::default();
     for i in 0..12 {
         cmd.motors[i] = MotorCmd::torque(0.5 * i as f32 - 3.0);
     }
     let mut out = [0u8; LOWCMD_LEN];
-    common::bench("LowCmd encode (610 B, with CRC)", 5000, 100, || {
+    common::bench("LowCmd encode (610 B, with CRC)", n, || {
         black_box(&cmd).encode(black_box(&mut out)).unwrap();
     });
     let state_frame = std::fs::read(concat!(
@@ -21,18 +28,18 @@ fn main() {
         "/tests/vectors/lowstate_example_771.bin"
     ))
     .unwrap();
-    common::bench("LowState decode (771 B, with CRC)", 5000, 100, || {
+    common::bench("LowState decode (771 B, with CRC)", n, || {
         black_box(LowState::decode(black_box(&state_frame)).unwrap());
     });
     let st = LowState::decode(&state_frame).unwrap();
     let mut sout = [0u8; LOWSTATE_LEN];
-    common::bench("LowState encode (stub plant side)", 5000, 100, || {
+    common::bench("LowState encode (stub plant side)", n, || {
         black_box(&st).encode(black_box(&mut sout));
     });
-    common::bench("LowCmd decode (stub plant side)", 5000, 100, || {
+    common::bench("LowCmd decode (stub plant side)", n, || {
         black_box(LowCmd::decode(black_box(&out)).unwrap());
     });
-    common::bench("CRC alone over 771 B", 5000, 100, || {
+    common::bench("CRC alone over 771 B", n, || {
         black_box(crc32_frame(black_box(&state_frame)));
     });
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use himha::config::{Config, HistoryStart};
 use himha::control::policy_step::PolicyRunner;
 use himha::policy::observation::{ObsInput, ObservationBuilder};
-use himha::policy::{InferError, OnnxPolicy, PolicyEngine, PolicyLoadError};
+use himha::policy::{InferError, OnnxPolicy, PolicyEngine, PolicyLoadError, SessionSettings};
 use himha::robot::joints::{JointMap, Policy, Sdk};
 use serde_json::Value;
 
@@ -38,7 +38,11 @@ fn cfg() -> Config {
 }
 
 fn check_golden(model: &Path, golden: &Path) {
-    let (mut policy, contract) = OnnxPolicy::load(model, &cfg()).unwrap();
+    check_golden_with(model, golden, &SessionSettings::default());
+}
+
+fn check_golden_with(model: &Path, golden: &Path, settings: &SessionSettings) {
+    let (mut policy, contract) = OnnxPolicy::load_with(model, &cfg(), settings).unwrap();
     let g = json(golden);
     let cases = g["cases"].as_array().unwrap();
     assert!(cases.len() >= 8);
@@ -54,7 +58,7 @@ fn check_golden(model: &Path, golden: &Path) {
         ) {
             assert!(
                 (got - want).abs() <= 1e-5,
-                "{}: got {got}, want {want}",
+                "{} with {settings:?}: got {got}, want {want}",
                 case["name"]
             );
         }
@@ -67,6 +71,29 @@ fn himha_test_policy_matches_numpy_golden_vectors() {
         &root().join("policies/himha_test.onnx"),
         &fixture("himha_test_golden.json"),
     );
+}
+
+#[test]
+fn every_session_setting_computes_the_golden_vectors() {
+    let base = SessionSettings::default();
+    for settings in [
+        SessionSettings {
+            io_binding: !base.io_binding,
+            ..base
+        },
+        SessionSettings {
+            optimization_level: 0,
+            memory_pattern: false,
+            cpu_arena: false,
+            ..base
+        },
+    ] {
+        check_golden_with(
+            &root().join("policies/himha_test.onnx"),
+            &fixture("himha_test_golden.json"),
+            &settings,
+        );
+    }
 }
 
 #[test]

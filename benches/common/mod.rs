@@ -1,5 +1,6 @@
-//! A small timing harness: runs a closure in batches, reports per-call percentiles and the
-//! machine the numbers came from.
+//! A small timing harness: times single calls, reports their percentiles (a p99.9 only from
+//! 10 000 samples up, else the maximum alone) and the machine the numbers came from.
+//! `HIMHA_BENCH_QUICK=1` makes every bench short enough to check that it works.
 
 use std::time::{Duration, Instant};
 
@@ -8,10 +9,23 @@ use std::sync::atomic::AtomicBool;
 
 use himha::config::Config;
 use himha::control::service::{RunSummary, ServiceOptions, run_service};
+use himha::control::stats::MIN_COUNT_FOR_P999;
 use himha::ipc::service as ipcsvc;
 use himha::ipc::types::{CommandMsg, kind};
 
-/// The CPU model and core count, for quoting figures with their machine.
+/// True with `HIMHA_BENCH_QUICK=1`: a run to check the bench works, not to quote.
+#[allow(dead_code)]
+pub fn quick() -> bool {
+    std::env::var("HIMHA_BENCH_QUICK").is_ok_and(|v| v == "1")
+}
+
+/// `full` normally, `quick` with `HIMHA_BENCH_QUICK=1`.
+#[allow(dead_code)]
+pub fn size(full: usize, quick_size: usize) -> usize {
+    if quick() { quick_size } else { full }
+}
+
+/// The CPU model, cores, memory and kernel, for quoting figures with their machine.
 pub fn machine() -> String {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let model = cpuinfo
@@ -20,38 +34,80 @@ pub fn machine() -> String {
         .map(|l| l.trim_start_matches([' ', '\t', ':']).to_owned())
         .unwrap_or_else(|| "unknown CPU".into());
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    format!("{model}, {cores} cores")
+    let mem_gib = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|m| {
+            m.lines()
+                .find_map(|l| l.strip_prefix("MemTotal:"))
+                .and_then(|v| v.trim().trim_end_matches(" kB").parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0 / 1024.0);
+    let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
+    let load = std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default();
+    format!(
+        "{model}, {cores} cores, {mem_gib:.0} GiB, Linux {}, load average {load}{}",
+        kernel.trim(),
+        if quick() {
+            " (HIMHA_BENCH_QUICK: too short to quote)"
+        } else {
+            ""
+        }
+    )
 }
 
-/// Percentiles of a set of durations (ns).
-pub fn percentiles(mut ns: Vec<f64>) -> (f64, f64, f64, f64) {
+/// Percentiles of single samples (ns): p50, p99, p99.9 (None below 10 000 samples), max.
+pub fn percentiles(mut ns: Vec<f64>) -> (f64, f64, Option<f64>, f64) {
     ns.sort_by(f64::total_cmp);
     let at = |q: f64| ns[((ns.len() as f64 * q) as usize).min(ns.len() - 1)];
-    (at(0.5), at(0.99), at(0.999), *ns.last().unwrap())
+    let p999 = (ns.len() as u64 >= MIN_COUNT_FOR_P999).then(|| at(0.999));
+    (at(0.5), at(0.99), p999, *ns.last().unwrap())
 }
 
-/// Times `f` in `samples` batches of `batch` calls; prints ns per call.
-#[allow(dead_code)]
-pub fn bench(name: &str, samples: usize, batch: usize, mut f: impl FnMut()) {
-    for _ in 0..batch * 10 {
-        f();
-    }
-    let mut per_call = Vec::with_capacity(samples);
-    for _ in 0..samples {
-        let t = Instant::now();
-        for _ in 0..batch {
-            f();
-        }
-        per_call.push(t.elapsed().as_nanos() as f64 / batch as f64);
-    }
-    let (p50, p99, p999, max) = percentiles(per_call);
-    println!(
-        "{name:<40} p50 {:>9.3} us  p99 {:>9.3} us  p99.9 {:>9.3} us  max {:>9.3} us  ({samples} x {batch} calls)",
+/// One table-ready line: `name  p50  p99  p99.9 (or -)  max  (n)`, in µs.
+pub fn row(name: &str, samples_ns: Vec<f64>) -> String {
+    let n = samples_ns.len();
+    let (p50, p99, p999, max) = percentiles(samples_ns);
+    let p999 = p999.map_or_else(|| "       -".to_owned(), |p| format!("{:>8.3}", p / 1e3));
+    format!(
+        "{name:<44} p50 {:>8.3} us  p99 {:>8.3} us  p99.9 {p999} us  max {:>8.3} us  (n = {n})",
         p50 / 1e3,
         p99 / 1e3,
-        p999 / 1e3,
         max / 1e3
-    );
+    )
+}
+
+/// What reading the clock around a call costs, ns (p50 of back-to-back `Instant` pairs): it
+/// is inside every single-call sample.
+#[allow(dead_code)]
+pub fn clock_cost_ns() -> f64 {
+    let mut ns: Vec<f64> = (0..20_000)
+        .map(|_| {
+            let t = Instant::now();
+            std::hint::black_box(());
+            t.elapsed().as_nanos() as f64
+        })
+        .collect();
+    ns.sort_by(f64::total_cmp);
+    ns[ns.len() / 2]
+}
+
+/// Times `samples` single calls of `f` (after a warm-up); prints one line, returns the samples.
+#[allow(dead_code)]
+pub fn bench(name: &str, samples: usize, mut f: impl FnMut()) -> Vec<f64> {
+    for _ in 0..samples.min(1000) {
+        f();
+    }
+    let ns: Vec<f64> = (0..samples)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_nanos() as f64
+        })
+        .collect();
+    println!("{}", row(name, ns.clone()));
+    ns
 }
 
 /// Stand, walk, then dock with the lease refreshed, like the UAV would.

@@ -5,7 +5,7 @@ pub mod contract;
 pub mod observation;
 pub mod onnx;
 
-pub use onnx::{OnnxPolicy, PolicyLoadError};
+pub use onnx::{OnnxPolicy, PolicyLoadError, SessionSettings};
 
 /// Runs a network on an observation history. The real one is [`OnnxPolicy`].
 pub trait PolicyEngine {

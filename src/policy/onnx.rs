@@ -5,10 +5,11 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use ort::AsPointer;
 use ort::environment::Environment;
 use ort::memory::Allocator;
 use ort::session::builder::GraphOptimizationLevel;
-use ort::session::{HasSelectedOutputs, OutputSelector, RunOptions, Session};
+use ort::session::{HasSelectedOutputs, IoBinding, OutputSelector, RunOptions, Session};
 use ort::value::{Tensor, ValueType};
 
 use crate::config::Config;
@@ -70,17 +71,71 @@ pub fn environment() -> Result<&'static Environment, PolicyLoadError> {
         .map_err(|e| PolicyLoadError::Runtime(e.clone()))
 }
 
+/// ONNX Runtime's session options that may change the step's speed (one intra-op thread, no
+/// spinning, always). `Default` is what the service uses; `benches/policy.rs` measures each
+/// (measured on the 2-core VM, p50 of a hot step: optimisation level 3 and the memory pattern
+/// each save about 1.4 µs, IoBinding about 0.5 µs, the arena nothing measurable; all kept).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SessionSettings {
+    /// Graph optimisation level: 0 = none, 1 = basic, 2 = extended, 3 = all.
+    pub optimization_level: u8,
+    /// Plan the intermediate buffers once from the first runs' shapes.
+    pub memory_pattern: bool,
+    /// The CPU arena allocator (else plain malloc per intermediate buffer).
+    pub cpu_arena: bool,
+    /// Input and outputs bound once (IoBinding, run with `RunWithBinding`) instead of passed
+    /// by name on every run (preallocated outputs).
+    pub io_binding: bool,
+}
+
+impl Default for SessionSettings {
+    fn default() -> Self {
+        SessionSettings {
+            optimization_level: 3,
+            memory_pattern: true,
+            cpu_arena: true,
+            io_binding: true,
+        }
+    }
+}
+
+/// How the network's input and outputs reach `Run`.
+enum Io {
+    /// Input by name, outputs preallocated in the run options.
+    Named(RunOptions<HasSelectedOutputs>),
+    /// Bound once; the outputs are written into these tensors.
+    Bound {
+        binding: Box<IoBinding>,
+        actions: Tensor<f32>,
+        est_vel: Tensor<f32>,
+    },
+}
+
 /// A loaded network and its reconciled contract.
 pub struct OnnxPolicy {
     session: Session,
     input: Tensor<f32>,
-    run_opts: RunOptions<HasSelectedOutputs>,
+    io: Io,
     input_len: usize,
 }
 
-fn build_session(env: &Environment, model: &Path) -> ort::Result<Session> {
+fn build_session(
+    env: &Environment,
+    model: &Path,
+    settings: &SessionSettings,
+) -> ort::Result<Session> {
+    let level = match settings.optimization_level {
+        0 => GraphOptimizationLevel::Disable,
+        1 => GraphOptimizationLevel::Level1,
+        2 => GraphOptimizationLevel::Level2,
+        _ => GraphOptimizationLevel::Level3,
+    };
     Session::builder(env)?
-        .with_optimization_level(GraphOptimizationLevel::Level3)?
+        .with_optimization_level(level)?
+        .with_memory_pattern(settings.memory_pattern)?
+        .with_execution_providers([ort::ep::CPU::default()
+            .with_arena_allocator(settings.cpu_arena)
+            .build()])?
         .with_intra_threads(1)?
         .with_inter_threads(1)?
         .with_parallel_execution(false)?
@@ -107,6 +162,15 @@ impl OnnxPolicy {
         model: &Path,
         cfg: &Config,
     ) -> Result<(OnnxPolicy, PolicyContract), PolicyLoadError> {
+        Self::load_with(model, cfg, &SessionSettings::default())
+    }
+
+    /// [`OnnxPolicy::load`] with other session settings.
+    pub fn load_with(
+        model: &Path,
+        cfg: &Config,
+        settings: &SessionSettings,
+    ) -> Result<(OnnxPolicy, PolicyContract), PolicyLoadError> {
         let env = environment()?;
         let model_err = |message: String| PolicyLoadError::Model {
             path: model.to_owned(),
@@ -115,7 +179,7 @@ impl OnnxPolicy {
         if !model.exists() {
             return Err(model_err("no such file".into()));
         }
-        let session = build_session(env, model).map_err(|e| model_err(e.to_string()))?;
+        let session = build_session(env, model, settings).map_err(|e| model_err(e.to_string()))?;
         let name = model.display().to_string();
         let inputs = session.inputs();
         if inputs.len() != 1 {
@@ -152,22 +216,50 @@ impl OnnxPolicy {
 
         let ort_err = |e: ort::Error| model_err(e.to_string());
         let alloc = Allocator::default();
-        let input = Tensor::<f32>::new(&alloc, [1usize, input_len]).map_err(ort_err)?;
-        let run_opts = RunOptions::new().map_err(ort_err)?.with_outputs(
-            OutputSelector::default()
-                .preallocate(
-                    ACTIONS_NAME,
-                    Tensor::<f32>::new(&alloc, [1usize, 12]).map_err(ort_err)?,
-                )
-                .preallocate(
-                    EST_VEL_NAME,
-                    Tensor::<f32>::new(&alloc, [1usize, 3]).map_err(ort_err)?,
+        let mut input = Tensor::<f32>::new(&alloc, [1usize, input_len]).map_err(ort_err)?;
+        let actions = Tensor::<f32>::new(&alloc, [1usize, 12]).map_err(ort_err)?;
+        let est_vel = Tensor::<f32>::new(&alloc, [1usize, 3]).map_err(ort_err)?;
+        let io = if settings.io_binding {
+            let mut binding = session.create_binding().map_err(ort_err)?;
+            // Bound by pointer, not through `bind_input`, which may bind a copy: the values
+            // written into `input` before each run must be the ones the run reads.
+            let name = std::ffi::CString::new(shapes.input_name.as_str())
+                .map_err(|e| model_err(e.to_string()))?;
+            // SAFETY: both pointers are live: the binding and the tensor are kept together in
+            // `self` and the tensor's buffer never moves.
+            unsafe {
+                ort::Error::result_from_status((ort::api().BindInput)(
+                    binding.ptr_mut(),
+                    name.as_ptr(),
+                    input.ptr_mut(),
+                ))
+            }
+            .map_err(ort_err)?;
+            let (mut actions, mut est_vel) = (actions, est_vel);
+            binding
+                .bind_output(ACTIONS_NAME, &mut actions)
+                .map_err(ort_err)?;
+            binding
+                .bind_output(EST_VEL_NAME, &mut est_vel)
+                .map_err(ort_err)?;
+            Io::Bound {
+                binding: Box::new(binding),
+                actions,
+                est_vel,
+            }
+        } else {
+            Io::Named(
+                RunOptions::new().map_err(ort_err)?.with_outputs(
+                    OutputSelector::default()
+                        .preallocate(ACTIONS_NAME, actions)
+                        .preallocate(EST_VEL_NAME, est_vel),
                 ),
-        );
+            )
+        };
         let mut policy = OnnxPolicy {
             session,
             input,
-            run_opts,
+            io,
             input_len,
         };
         // ONNX Runtime plans its memory on the first runs: do them here, not in the loop,
@@ -201,23 +293,50 @@ impl PolicyEngine for OnnxPolicy {
             .extract_tensor_mut()
             .1
             .copy_from_slice(obs_history);
-        let out = self
-            .session
-            .run_with_options(ort::inputs![&self.input], &self.run_opts)
-            .map_err(|_| InferError::Runtime)?;
-        let a = out[ACTIONS_NAME]
-            .try_extract_tensor::<f32>()
-            .map_err(|_| InferError::Runtime)?
-            .1;
-        let v = out[EST_VEL_NAME]
-            .try_extract_tensor::<f32>()
-            .map_err(|_| InferError::Runtime)?
-            .1;
-        if a.len() != 12 || v.len() != 3 {
-            return Err(InferError::Runtime);
+        let copy_out = |a: &[f32], v: &[f32], actions: &mut [f32; 12], est_vel: &mut [f32; 3]| {
+            if a.len() != 12 || v.len() != 3 {
+                return Err(InferError::Runtime);
+            }
+            actions.copy_from_slice(a);
+            est_vel.copy_from_slice(v);
+            Ok(())
+        };
+        match &mut self.io {
+            Io::Named(run_opts) => {
+                let out = self
+                    .session
+                    .run_with_options(ort::inputs![&self.input], run_opts)
+                    .map_err(|_| InferError::Runtime)?;
+                let a = out[ACTIONS_NAME]
+                    .try_extract_tensor::<f32>()
+                    .map_err(|_| InferError::Runtime)?
+                    .1;
+                let v = out[EST_VEL_NAME]
+                    .try_extract_tensor::<f32>()
+                    .map_err(|_| InferError::Runtime)?
+                    .1;
+                copy_out(a, v, actions, est_vel)
+            }
+            Io::Bound {
+                binding,
+                actions: a,
+                est_vel: v,
+            } => {
+                // `Session::run_binding` collects the outputs into new values (allocating);
+                // the bound tensors already hold them, so run the binding directly.
+                // SAFETY: the session and binding are live and belong together.
+                let status = unsafe {
+                    (ort::api().RunWithBinding)(
+                        self.session.ptr_mut(),
+                        std::ptr::null(),
+                        binding.ptr(),
+                    )
+                };
+                // SAFETY: a status returned by the API, released by this call.
+                unsafe { ort::Error::result_from_status(status) }
+                    .map_err(|_| InferError::Runtime)?;
+                copy_out(a.extract_tensor().1, v.extract_tensor().1, actions, est_vel)
+            }
         }
-        actions.copy_from_slice(a);
-        est_vel.copy_from_slice(v);
-        Ok(())
     }
 }
