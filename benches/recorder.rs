@@ -1,7 +1,9 @@
 //! What the flight recorder costs the loop: the same scripted service run (stub plant on
-//! loopback, stand, walk, dock, HIM-HA test network) without and then with a recorder
-//! subscribed and writing MCAP, comparing tick compute time (`LocoState.compute_ns`) and period
-//! jitter. `HIMHA_BENCH_SECONDS` sets the length of each run (default 20 s).
+//! loopback, stand, walk, dock, HIM-HA test network) without and with a recorder subscribed
+//! and writing MCAP, alternating (A B A B ...) so a change in the machine's load falls on both
+//! alike; tick compute time, loop thread CPU time and period jitter of each condition over all
+//! its runs. `HIMHA_BENCH_SECONDS` sets the length of each run (default 10 s),
+//! `HIMHA_BENCH_PAIRS` the number of A B pairs (default 4); `HIMHA_BENCH_QUICK=1`: 2 x 4 s.
 
 mod common;
 
@@ -12,7 +14,7 @@ use std::time::Duration;
 
 use himha::config::Config;
 use himha::control::service::RunSummary;
-use himha::control::stats::Percentiles;
+use himha::control::stats::Histogram;
 use himha::plant::PlantHandle;
 use himha::record::{RecordOptions, RecordReport, RecorderSettings};
 
@@ -69,50 +71,88 @@ fn run(seconds: f64, with_recorder: bool) -> (RunSummary, Option<(RecordReport, 
     (summary, rec)
 }
 
-fn line(name: &str, p: &Percentiles) {
-    println!("  {name:<22} {p}");
+/// One condition's figures over all its runs.
+#[derive(Default)]
+struct Condition {
+    /// Every tick of every run of the condition.
+    compute: Histogram,
+    jitter: Histogram,
+    runs: Vec<String>,
+}
+
+fn env_or(name: &str, default: f64) -> f64 {
+    std::env::var(name)
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(default)
 }
 
 fn main() {
-    let seconds: f64 = std::env::var("HIMHA_BENCH_SECONDS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(20.0);
+    let quick = common::quick();
+    let seconds = env_or("HIMHA_BENCH_SECONDS", if quick { 4.0 } else { 10.0 });
+    let pairs = env_or("HIMHA_BENCH_PAIRS", if quick { 1.0 } else { 4.0 }) as usize;
     println!(
-        "recorder cost to the loop: 2 x {seconds} s at 500 Hz on {}",
+        "recorder cost to the loop: {pairs} x (without, with) x {seconds} s at 500 Hz, alternating, on {}",
         common::machine()
     );
-    for with in [false, true] {
-        let load = loadavg();
-        let cpu0 = process_cpu_s();
-        let (s, rec) = run(seconds, with);
-        let cpu_s = process_cpu_s() - cpu0;
-        let c = &s.counters;
+    let mut conditions = [Condition::default(), Condition::default()];
+    for pair in 0..pairs {
+        for with in [false, true] {
+            let load = loadavg();
+            let cpu0 = process_cpu_s();
+            let (s, rec) = run(seconds, with);
+            let cpu_s = process_cpu_s() - cpu0;
+            let c = &s.counters;
+            let cond = &mut conditions[with as usize];
+            let t = &s.timing;
+            let cpu_us = (t.policy_ticks.cpu.mean_us * t.policy_ticks.ticks as f64
+                + t.other_ticks.cpu.mean_us * t.other_ticks.ticks as f64)
+                / c.ticks.max(1) as f64;
+            let mut line = format!(
+                "  run {}: {} ticks, {} late, {} overruns; compute p50 {:.1} p99 {:.1} us; loop CPU mean {cpu_us:.1} us a tick; process CPU {:.1} % of a core; load before {load}",
+                pair + 1,
+                c.ticks,
+                c.late_ticks,
+                c.overruns,
+                s.compute.p50_us,
+                s.compute.p99_us,
+                100.0 * cpu_s / seconds
+            );
+            if let Some((r, bytes)) = rec {
+                line += &format!(
+                    "; recorded {} ticks, {} dropped in {} gaps, {:.2} MB/s",
+                    r.ticks_recorded,
+                    r.ticks_dropped,
+                    r.gaps,
+                    bytes as f64 / 1e6 / seconds
+                );
+            }
+            cond.compute.merge(&s.compute_histogram);
+            cond.jitter.merge(&s.jitter_histogram);
+            cond.runs.push(line);
+        }
+    }
+    for (with, cond) in conditions.iter().enumerate() {
         println!(
-            "{}: {} ticks, {} late, {} overruns, {} policy steps; process CPU {:.2} s ({:.1} % of a core); load average before {load}",
-            if with {
+            "{}:",
+            if with == 1 {
                 "with a recorder (lz4 MCAP, niced)"
             } else {
                 "without a recorder"
-            },
-            c.ticks,
-            c.late_ticks,
-            c.overruns,
-            s.last.policy_steps,
-            cpu_s,
-            100.0 * cpu_s / seconds
+            }
         );
-        line("tick compute", &s.compute);
-        line("|period - nominal|", &s.jitter);
-        if let Some((r, bytes)) = rec {
-            println!(
-                "  recorder: {} ticks recorded, {} dropped in {} gaps, {:.1} MB written ({:.2} MB/s)",
-                r.ticks_recorded,
-                r.ticks_dropped,
-                r.gaps,
-                bytes as f64 / 1e6,
-                bytes as f64 / 1e6 / seconds
-            );
+        for r in &cond.runs {
+            println!("{r}");
         }
+        println!(
+            "  {:<22} {}",
+            "tick compute, all runs",
+            cond.compute.percentiles()
+        );
+        println!(
+            "  {:<22} {}",
+            "|period - nominal|",
+            cond.jitter.percentiles()
+        );
     }
 }

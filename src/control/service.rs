@@ -63,6 +63,9 @@ pub struct RunSummary {
     pub period: Percentiles,
     /// |period − nominal|.
     pub jitter: Percentiles,
+    /// The histograms behind `compute` and `jitter` (to pool several runs).
+    pub compute_histogram: Histogram,
+    pub jitter_histogram: Histogram,
     /// Where each tick's time went: phases, wall and CPU time, policy ticks apart; wake-up
     /// lateness.
     pub timing: TimingSummary,
@@ -253,6 +256,8 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         compute: b.compute.percentiles(),
         period: b.period.percentiles(),
         jitter: b.jitter.percentiles(),
+        compute_histogram: b.compute,
+        jitter_histogram: b.jitter,
         timing: b.timing.summary(),
         measure_cost,
         last: b.last,

@@ -86,7 +86,24 @@ fn upper_edge_us(i: usize) -> f64 {
     }
 }
 
+impl std::fmt::Debug for Histogram {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Histogram({})", self.percentiles())
+    }
+}
+
 impl Histogram {
+    /// Adds another histogram's samples (several runs pooled).
+    pub fn merge(&mut self, other: &Histogram) {
+        for (a, b) in self.counts.iter_mut().zip(other.counts.iter()) {
+            *a += b;
+        }
+        self.overflow += other.overflow;
+        self.total += other.total;
+        self.sum_ns = self.sum_ns.saturating_add(other.sum_ns);
+        self.max_ns = self.max_ns.max(other.max_ns);
+    }
+
     pub fn record_ns(&mut self, ns: u64) {
         match self.counts.get_mut(bin_of(ns)) {
             Some(c) => *c += 1,
