@@ -110,6 +110,56 @@ pub fn bench(name: &str, samples: usize, mut f: impl FnMut()) -> Vec<f64> {
     ns
 }
 
+/// `n` hot single-call samples of himha's policy step (observation, ONNX, targets, PD) on
+/// `model` with the service's session settings, ns.
+#[allow(dead_code)]
+pub fn policy_step_samples(root: &std::path::Path, model: &std::path::Path, n: usize) -> Vec<f64> {
+    use himha::control::pd::{JointLimits, pd_torques};
+    use himha::control::policy_step::PolicyRunner;
+    use himha::policy::OnnxPolicy;
+    use himha::policy::observation::ObsInput;
+    use himha::robot::joints::Sdk;
+    use std::hint::black_box;
+
+    let cfg = Config::load(&root.join("config/stub.toml")).unwrap();
+    let (engine, contract) = OnnxPolicy::load(model, &cfg).unwrap();
+    let (kp, kd) = (contract.kp, contract.kd);
+    let mut runner = PolicyRunner::new(engine, contract, &cfg);
+    let limits = JointLimits::from_config(&cfg.joints);
+    let mut input = ObsInput {
+        quaternion_wxyz: [0.99, 0.01, 0.13, 0.0],
+        gyroscope_radps: [0.05, -0.1, 0.02],
+        q_rad: Sdk(cfg.joints.default_pose_rad.sdk_array()),
+        dq_radps: Sdk([0.2; 12]),
+    };
+    let mut k = 0u32;
+    let mut step = || {
+        k += 1;
+        input.gyroscope_radps[0] = (k % 100) as f32 * 1e-3;
+        let out = *runner
+            .step(black_box(&input), [0.3, 0.0, 0.1], k.is_multiple_of(2))
+            .unwrap();
+        black_box(pd_torques(
+            &out.q_target,
+            &input.q_rad,
+            &input.dq_radps,
+            kp,
+            kd,
+            &limits,
+        ));
+    };
+    for _ in 0..1000 {
+        step();
+    }
+    (0..n)
+        .map(|_| {
+            let t = Instant::now();
+            step();
+            t.elapsed().as_nanos() as f64
+        })
+        .collect()
+}
+
 /// Stand, walk, then dock with the lease refreshed, like the UAV would.
 #[allow(dead_code)]
 pub fn drive(instance: String, seconds: f64) -> std::thread::JoinHandle<()> {
