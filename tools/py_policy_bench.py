@@ -8,7 +8,9 @@ onnxruntime with one thread, clip, joint targets and the PD torques; and the onn
 alone. `loop` is a 500 Hz loop against a himha plant (`himha plant --config config/stub.toml`):
 absolute deadlines, drain the socket, decode the newest LowState (CRC checked), the policy step
 every 10th tick, PD every tick, encode a LowCmd (CRC) and send it. It has no supervisor, mode
-machine, IPC or snapshots: it is a lower bound on what the same loop costs in Python. Both print
+machine, IPC or snapshots: it is a lower bound on what the same loop costs in Python (its CRC is
+plain Python, as the standard library has none of this polynomial: most of a non-policy tick's
+time). Both print
 percentiles of single samples (p99.9 only from 10 000 samples up) and CPU time per tick.
 `cargo bench --bench py_compare` runs both beside himha's and prints the ratios.
 """
