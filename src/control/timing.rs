@@ -167,13 +167,13 @@ impl TickStats {
 pub struct MeasureCost {
     pub monotonic_read_ns: f64,
     pub thread_cpu_read_ns: f64,
-    /// What the timing adds to a tick without a policy step (5 monotonic and 2 CPU-clock
+    /// What the timing adds to a tick without a policy step (4 monotonic and 2 CPU-clock
     /// reads; a policy tick adds 2 monotonic reads more), ns.
     pub per_tick_ns: f64,
 }
 
 /// Monotonic clock reads the timing adds to a tick without a policy step.
-const TIMING_MONOTONIC_READS: f64 = 5.0;
+const TIMING_MONOTONIC_READS: f64 = 4.0;
 const TIMING_CPU_READS: f64 = 2.0;
 
 /// Median cost of one call of `read`, ns, timed in batches of 100.
