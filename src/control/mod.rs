@@ -10,6 +10,7 @@ pub mod signals;
 pub mod stance;
 pub mod stats;
 pub mod supervisor;
+pub mod timing;
 
 pub use controller::{Controller, Mode, Reply, Request, TickInput};
 pub use supervisor::{SafeCmd, Supervisor, TripCause};
