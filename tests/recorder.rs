@@ -53,9 +53,22 @@ fn config(instance: &str, plant: &PlantHandle) -> Config {
     cfg
 }
 
-/// Stand, then walk with a velocity command, then dock: the policy runs.
-fn drive(instance: &str) {
-    let deadline = Instant::now() + Duration::from_secs(10);
+/// Stand, then walk with a velocity command, then dock: the policy runs. Panics with the
+/// service's own result when it ended before answering.
+fn drive<T: std::fmt::Debug>(
+    instance: &str,
+    svc: std::thread::JoinHandle<T>,
+) -> std::thread::JoinHandle<T> {
+    if let Err(e) = requests(instance, &svc) {
+        panic!("{e}; the service thread returned {:?}", svc.join());
+    }
+    svc
+}
+
+fn requests<T>(instance: &str, svc: &std::thread::JoinHandle<T>) -> Result<(), String> {
+    // Generous: a debug-build service among other test processes on a loaded 2-core machine
+    // can take several seconds to start answering.
+    let deadline = Instant::now() + Duration::from_secs(30);
     let say = |k: u32, args: [f32; 4]| loop {
         match ipcsvc::request_once(
             instance,
@@ -67,18 +80,20 @@ fn drive(instance: &str) {
         ) {
             // Walking and docking wait for the stand-up to finish, which a loaded machine
             // (a loop held back, skipping periods) can make later than planned.
-            Ok(r) if r.accepted != 0 || k == kind::STAND => return,
-            Ok(r) if Instant::now() > deadline => panic!("refused: {}", r.text()),
+            Ok(r) if r.accepted != 0 || k == kind::STAND => return Ok(()),
+            Ok(r) if Instant::now() > deadline => return Err(format!("refused: {}", r.text())),
             Ok(_) => std::thread::sleep(Duration::from_millis(50)),
-            Err(e) if Instant::now() > deadline => panic!("service did not answer: {e}"),
+            Err(e) if Instant::now() > deadline || svc.is_finished() => {
+                return Err(format!("service did not answer: {e}"));
+            }
             Err(_) => std::thread::sleep(Duration::from_millis(20)),
         }
     };
-    say(kind::STAND, [0.0; 4]);
+    say(kind::STAND, [0.0; 4])?;
     std::thread::sleep(Duration::from_millis(700));
-    say(kind::WALK, [0.3, 0.0, 0.0, 5.0]);
+    say(kind::WALK, [0.3, 0.0, 0.0, 5.0])?;
     std::thread::sleep(Duration::from_millis(600));
-    say(kind::DOCK_ON, [5.0, 0.0, 0.0, 0.0]);
+    say(kind::DOCK_ON, [5.0, 0.0, 0.0, 0.0])
 }
 
 /// A service run of `secs` with the recorder on its own thread; both end by themselves.
@@ -132,8 +147,7 @@ fn recorded_run_with(
             )
         })
     };
-    drive(&inst);
-    let summary = svc.join().unwrap().unwrap();
+    let summary = drive(&inst, svc).join().unwrap().unwrap();
     // Everything the service published is queued for the recorder by now.
     stop.store(true, Ordering::Relaxed);
     let report = rec.join().unwrap().unwrap();
@@ -368,7 +382,7 @@ fn a_recorder_killed_with_sigkill_leaves_a_file_that_reads() {
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
-    drive(&inst);
+    let svc = drive(&inst, svc);
     std::thread::sleep(Duration::from_millis(1500));
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
