@@ -1,9 +1,11 @@
 //! The laptop's side of the UDP link: one connected, non-blocking socket. Each poll drains the
 //! socket and keeps the newest valid state, as Unitree's SDK does, but a bad datagram is counted
-//! and never replaces a good state.
+//! and never replaces a good state. Datagrams carry the kernel's receive time stamp
+//! (`SO_TIMESTAMPNS`, CLOCK_REALTIME), read with `recvmsg` into a preallocated control buffer.
 
 use std::io;
 use std::net::{SocketAddr, UdpSocket};
+use std::os::fd::AsRawFd;
 
 use std::fmt;
 
@@ -86,12 +88,20 @@ impl LinkStats {
     }
 }
 
+/// Room for one `SCM_TIMESTAMPNS` control message (`CMSG_SPACE(16)` = 32 bytes), aligned.
+const CONTROL_WORDS: usize = 8;
+
 /// The robot link. Owns the socket; plain methods, no threads.
 pub struct RobotLink {
     socket: UdpSocket,
     robot: SocketAddr,
     buf: [u8; 2048],
+    control: [u64; CONTROL_WORDS],
     latest: Option<LowState>,
+    /// Receive time of `latest`, ns since the Unix epoch.
+    latest_arrival_utc_ns: u64,
+    /// A valid state arrived since the last [`RobotLink::poll`].
+    fresh: bool,
     stats: LinkStats,
     last_error: Option<DecodeError>,
     last_implausible: Option<Implausible>,
@@ -104,11 +114,25 @@ impl RobotLink {
         let socket = UdpSocket::bind(bind)?;
         socket.connect(robot)?;
         socket.set_nonblocking(true)?;
+        let on: libc::c_int = 1;
+        // SAFETY: valid socket and option value. Without stamps, the read time stands in.
+        unsafe {
+            libc::setsockopt(
+                socket.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_TIMESTAMPNS,
+                (&raw const on).cast(),
+                size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
         Ok(RobotLink {
             socket,
             robot,
             buf: [0; 2048],
+            control: [0; CONTROL_WORDS],
             latest: None,
+            latest_arrival_utc_ns: 0,
+            fresh: false,
             stats: LinkStats::default(),
             last_error: None,
             last_implausible: None,
@@ -123,13 +147,22 @@ impl RobotLink {
         self.robot
     }
 
-    /// Drains every pending datagram. Returns true if at least one valid state arrived; the
-    /// newest of them is then [`RobotLink::latest`].
+    /// Drains every pending datagram. Returns true if at least one valid state arrived since the
+    /// previous poll (here or in a [`RobotLink::drain`] in between); the newest of them is then
+    /// [`RobotLink::latest`].
     pub fn poll(&mut self) -> bool {
-        let mut fresh = false;
+        self.drain();
+        std::mem::take(&mut self.fresh)
+    }
+
+    /// Reads every pending datagram into the link's state without ending the poll period: the
+    /// next [`RobotLink::poll`] reports what was read here as if it had read it itself. Returns
+    /// the number of datagrams read.
+    pub fn drain(&mut self) -> u64 {
+        let before = self.stats.datagrams;
         loop {
-            let n = match self.socket.recv(&mut self.buf) {
-                Ok(n) => n,
+            let (n, stamp) = match self.recv() {
+                Ok(r) => r,
                 Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
                 // An ICMP "port unreachable" from an earlier send surfaces here; it is not data.
                 Err(_) => {
@@ -141,12 +174,13 @@ impl RobotLink {
             match LowState::decode(&self.buf[..n]) {
                 Ok(state) => match Implausible::of(&state) {
                     None => {
-                        if fresh {
+                        if self.fresh {
                             self.stats.superseded += 1;
                         }
                         self.latest = Some(state);
+                        self.latest_arrival_utc_ns = stamp;
                         self.stats.accepted += 1;
-                        fresh = true;
+                        self.fresh = true;
                     }
                     Some(what) => {
                         match what {
@@ -167,7 +201,66 @@ impl RobotLink {
                 }
             }
         }
-        fresh
+        self.stats.datagrams - before
+    }
+
+    /// One datagram into `buf`, with its kernel receive time (ns since the Unix epoch; without
+    /// a kernel stamp, the time it was read).
+    fn recv(&mut self) -> io::Result<(usize, u64)> {
+        let mut iov = libc::iovec {
+            iov_base: self.buf.as_mut_ptr().cast(),
+            iov_len: self.buf.len(),
+        };
+        // SAFETY: msghdr is plain data; all-zero is "no name, no control".
+        let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
+        msg.msg_iov = &raw mut iov;
+        msg.msg_iovlen = 1;
+        msg.msg_control = self.control.as_mut_ptr().cast();
+        msg.msg_controllen = size_of_val(&self.control) as _;
+        // SAFETY: iov and control point into buffers we own for the duration of the call.
+        let n = unsafe { libc::recvmsg(self.socket.as_raw_fd(), &raw mut msg, 0) };
+        if n < 0 {
+            return Err(io::Error::last_os_error());
+        }
+        let mut stamp = None;
+        // SAFETY: the kernel filled msg_controllen bytes of well-formed control messages; the
+        // CMSG_* walk stays inside them, and the payload is read unaligned.
+        unsafe {
+            let mut c = libc::CMSG_FIRSTHDR(&msg);
+            while !c.is_null() {
+                if (*c).cmsg_level == libc::SOL_SOCKET && (*c).cmsg_type == libc::SCM_TIMESTAMPNS {
+                    let ts: libc::timespec = std::ptr::read_unaligned(libc::CMSG_DATA(c).cast());
+                    stamp = Some(ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64);
+                }
+                c = libc::CMSG_NXTHDR(&msg, c);
+            }
+        }
+        let stamp = stamp.unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos() as u64)
+        });
+        Ok((n as usize, stamp))
+    }
+
+    /// Waits until a datagram is ready to read, for `timeout_ns` at most. Allocation-free.
+    pub fn wait_readable(&self, timeout_ns: u64) -> bool {
+        let mut p = libc::pollfd {
+            fd: self.socket.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ts = libc::timespec {
+            tv_sec: (timeout_ns / 1_000_000_000) as libc::time_t,
+            tv_nsec: (timeout_ns % 1_000_000_000) as libc::c_long,
+        };
+        // SAFETY: one valid pollfd and timespec; no signal mask. EINTR reads as "not ready".
+        unsafe { libc::ppoll(&raw mut p, 1, &ts, std::ptr::null()) > 0 }
+    }
+
+    /// Kernel receive time of [`RobotLink::latest`], ns since the Unix epoch (0: no state yet).
+    pub fn latest_arrival_utc_ns(&self) -> u64 {
+        self.latest_arrival_utc_ns
     }
 
     /// The newest valid state received so far.
