@@ -1,5 +1,6 @@
 //! The real-time tick allocates nothing in steady state: a counting global allocator watches the
-//! loop's thread while it walks and docks against the stub plant, policy steps included.
+//! loop's thread while it walks and docks against the stub plant, policy steps included, and
+//! while it waits for the robot's answer and hands it over between ticks.
 //! (ONNX Runtime's C++ core has its own allocator inside `Run`; that is outside Rust's view.)
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -12,6 +13,7 @@ use himha::config::Config;
 use himha::control::rt::{LoopState, RtLoop, monotonic_ns};
 use himha::control::{Controller, Mode, Request};
 use himha::ipc::ring;
+use himha::ipc::wake::Wake;
 use himha::plant::PlantHandle;
 use himha::policy::OnnxPolicy;
 use himha::robot::udp::RobotLink;
@@ -59,6 +61,8 @@ fn steady_state_ticks_allocate_nothing() {
     let link = RobotLink::open("127.0.0.1:0".parse().unwrap(), plant.addr()).unwrap();
     let (engine, contract) = OnnxPolicy::load(&cfg.resolve(&cfg.policy.model), &cfg).unwrap();
     let (snap_tx, mut snap_rx) = ring::channel(64);
+    let (arr_tx, mut arr_rx) = ring::channel(64);
+    let wake = Arc::new(Wake::new().unwrap());
     let (mut req_tx, req_rx) = ring::channel(8);
     let (rep_tx, mut rep_rx) = ring::channel(8);
     let mut rt = RtLoop {
@@ -66,6 +70,8 @@ fn steady_state_ticks_allocate_nothing() {
         controller: Controller::new(&cfg, engine, contract),
         period_ns: 2_000_000,
         snapshots: snap_tx,
+        arrivals: arr_tx,
+        wake: Arc::clone(&wake),
         requests: req_rx,
         replies: rep_tx,
         stop: Arc::new(AtomicBool::new(false)),
@@ -78,14 +84,18 @@ fn steady_state_ticks_allocate_nothing() {
         for _ in 0..ticks {
             WATCHED.with(|w| w.set(watch));
             rt.tick(&mut st, monotonic_ns());
+            rt.await_state(&mut st, monotonic_ns() + 1_500_000);
+            rt.wake.signal();
             WATCHED.with(|w| w.set(false));
             // The IPC side, off the watched thread section.
+            wake.clear();
             while snap_rx.pop().is_some() {}
+            while arr_rx.pop().is_some() {}
             while let Some((_, reply)) = rep_rx.pop() {
                 let r: himha::control::Reply = reply;
                 assert!(r.refused.is_none(), "{r}");
             }
-            std::thread::sleep(Duration::from_millis(2));
+            std::thread::sleep(Duration::from_micros(500));
         }
         ALLOCATIONS.load(Ordering::Relaxed) - before
     };

@@ -1,6 +1,8 @@
 //! The real-time loop: absolute deadlines, newest state in, one approved frame out, a snapshot
-//! handed to the IPC thread. Nothing here allocates, locks or logs after start-up; the only
-//! system calls are the socket, the clock and the sleep.
+//! handed to the IPC thread. Between ticks it waits on the socket for the robot's answer and
+//! hands that state to the IPC thread as soon as it arrives (the controller still reads it at
+//! the next deadline). Nothing here allocates, locks or logs after start-up; the only system
+//! calls are the socket, the clock, the sleep and the IPC thread's eventfd.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -8,13 +10,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use crate::control::controller::{BadFrame, Controller, Reply, Request, TickInput};
 use crate::control::signals;
 use crate::ipc::ring::{Consumer, Producer};
-use crate::ipc::types::LocoState;
+use crate::ipc::types::{LocoState, StateArrival};
+use crate::ipc::wake::Wake;
 use crate::policy::PolicyEngine;
 use crate::robot::udp::{Implausible, RobotLink};
 use crate::robot::wire::LOWCMD_LEN;
 
 /// A tick that starts later than this fraction of a period after its deadline is late.
 const LATE_FRACTION: u64 = 10;
+/// The wait for the robot's answer ends this fraction of a period before the next deadline, so
+/// the deadline itself is still met by `clock_nanosleep`.
+const ANSWER_GUARD_FRACTION: u64 = 8;
 
 /// Counters the loop keeps itself.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -25,6 +31,8 @@ pub struct LoopCounters {
     pub overruns: u64,
     pub snapshots_dropped: u64,
     pub replies_dropped: u64,
+    /// Arrivals the loop could not hand to the IPC thread.
+    pub arrivals_dropped: u64,
     pub max_compute_ns: u64,
 }
 
@@ -72,6 +80,11 @@ pub struct RtLoop<E> {
     pub controller: Controller<E>,
     pub period_ns: u64,
     pub snapshots: Producer<LocoState>,
+    /// Each new state as soon as the loop has read it.
+    pub arrivals: Producer<StateArrival>,
+    /// Signalled once per period, when the robot's answer arrived or the wait for it ended: the
+    /// IPC thread then takes the snapshot, the arrival and any replies in one wake-up.
+    pub wake: Arc<Wake>,
     pub requests: Consumer<(u64, Request)>,
     pub replies: Producer<(u64, Reply)>,
     pub stop: Arc<AtomicBool>,
@@ -96,6 +109,12 @@ pub struct LoopState {
     pub stopping_since: Option<u64>,
     /// Monotonic time and kind of the newest state frame refused for its content.
     pub last_bad_frame: Option<(u64, Implausible)>,
+    /// Implausible frames counted as of the previous tick (frames read between ticks are this
+    /// tick's news, as if the tick had read them).
+    pub implausible_seen: u64,
+    /// Valid states already handed over as arrivals (the link's `accepted` count).
+    pub forwarded_states: u64,
+    pub arrivals_sent: u64,
 }
 
 impl LoopState {
@@ -111,6 +130,9 @@ impl LoopState {
             frame: [0; LOWCMD_LEN],
             stopping_since: None,
             last_bad_frame: None,
+            implausible_seen: 0,
+            forwarded_states: 0,
+            arrivals_sent: 0,
         }
     }
 }
@@ -149,21 +171,71 @@ impl<E: PolicyEngine> RtLoop<E> {
             }
             self.tick(&mut st, now);
             deadline += self.period_ns;
+            self.await_state(&mut st, deadline - self.period_ns / ANSWER_GUARD_FRACTION);
+            self.wake.signal();
         }
         (st.counters, self)
+    }
+
+    /// After a tick: waits for the robot's answer (the first datagram, until monotonic
+    /// `until_ns` at most) and hands a new valid state to the IPC thread at once. The datagrams
+    /// only enter the link's pending state, which the next tick's poll reports as if it had
+    /// drained them itself: the controller computes the same from the same frames.
+    pub fn await_state(&mut self, st: &mut LoopState, until_ns: u64) {
+        loop {
+            let now = monotonic_ns();
+            if now >= until_ns || !self.link.wait_readable(until_ns - now) {
+                return;
+            }
+            if self.link.drain() > 0 {
+                self.forward_arrival(st);
+                return;
+            }
+        }
+    }
+
+    /// Hands the newest valid state to the IPC thread if it has not been handed over yet.
+    fn forward_arrival(&mut self, st: &mut LoopState) {
+        let accepted = self.link.stats().accepted;
+        if accepted == st.forwarded_states {
+            return;
+        }
+        st.forwarded_states = accepted;
+        let Some(state) = self.link.latest() else {
+            return;
+        };
+        let last = &st.snapshot;
+        let arrival = StateArrival {
+            seq: st.arrivals_sent,
+            arrival_utc_ns: self.link.latest_arrival_utc_ns(),
+            first_tick: st.counters.ticks,
+            robot_tick: state.tick,
+            mode: last.mode,
+            docking: last.docking,
+            _pad: [0; 2],
+            quaternion_wxyz: state.imu.quaternion_wxyz,
+            gyroscope_radps: state.imu.gyroscope_radps,
+            accelerometer_mps2: state.imu.accelerometer_mps2,
+            est_vel_mps: last.est_vel_mps,
+        };
+        st.arrivals_sent += 1;
+        if self.arrivals.push(arrival).is_err() {
+            st.counters.arrivals_dropped += 1;
+        }
     }
 
     /// One tick at monotonic time `now_ns`.
     pub fn tick(&mut self, st: &mut LoopState, now_ns: u64) {
         let period_ns = now_ns - st.prev_tick_ns;
         st.prev_tick_ns = now_ns;
-        let implausible_before = self.link.stats().implausible();
         if self.link.poll() {
             st.last_state_ns = Some(now_ns);
-            st.last_state_utc_ns = realtime_ns();
+            st.last_state_utc_ns = self.link.latest_arrival_utc_ns();
             st.unanswered_since_ns = None;
         }
-        let bad_now = self.link.stats().implausible() > implausible_before;
+        let implausible = self.link.stats().implausible();
+        let bad_now = implausible > st.implausible_seen;
+        st.implausible_seen = implausible;
         if bad_now && let Some(what) = self.link.last_implausible() {
             st.last_bad_frame = Some((now_ns, what));
         }
@@ -235,6 +307,8 @@ impl<E: PolicyEngine> RtLoop<E> {
         if self.snapshots.push(st.snapshot).is_err() {
             st.counters.snapshots_dropped += 1;
         }
+        // A state this tick read itself (it came after the wait ended) goes out now.
+        self.forward_arrival(st);
         st.counters.ticks += 1;
     }
 }

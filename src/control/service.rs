@@ -1,5 +1,7 @@
-//! The service: the real-time loop thread plus the IPC thread that carries its snapshots and
-//! requests to iceoryx2 and turns what it sees into log lines. The loop never waits for it.
+//! The service: the real-time loop thread plus the IPC thread that carries its snapshots,
+//! arrivals and requests to iceoryx2 and turns what it sees into log lines. The loop never waits
+//! for it; the IPC thread sleeps until the loop's eventfd or a client's `command_ready` event
+//! wakes it (about once per loop period).
 
 use std::io;
 use std::net::SocketAddr;
@@ -15,7 +17,8 @@ use crate::control::stats::{Histogram, Percentiles};
 use crate::control::supervisor::TripCause;
 use crate::ipc::ring;
 use crate::ipc::service::{self as ipcsvc, IpcError, PendingCommand};
-use crate::ipc::types::{CommandMsg, LocoState, ReplyMsg, kind};
+use crate::ipc::types::{CommandMsg, LocoState, ReplyMsg, StateArrival, kind};
+use crate::ipc::wake::{self, Wake};
 use crate::policy::contract::PolicyContract;
 use crate::policy::{OnnxPolicy, PolicyLoadError};
 use crate::robot::udp::RobotLink;
@@ -46,6 +49,8 @@ pub enum ServiceError {
     Realtime(String),
     #[error("a service thread failed: {0}")]
     Thread(String),
+    #[error("eventfd for the IPC thread: {0}")]
+    Wake(io::Error),
 }
 
 /// What a finished run saw.
@@ -63,6 +68,8 @@ pub struct RunSummary {
     pub modes: Vec<(f64, Mode)>,
     pub trips: Vec<TripRecord>,
     pub requests: u64,
+    /// Times the IPC thread woke up (about one per tick; it never polls).
+    pub ipc_wakeups: u64,
     pub contract: PolicyContract,
     pub realtime_notes: Vec<String>,
 }
@@ -143,6 +150,8 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
     }
 
     let (snap_tx, snap_rx) = ring::channel::<LocoState>(1024);
+    let (arr_tx, arr_rx) = ring::channel::<StateArrival>(256);
+    let wake = Arc::new(Wake::new().map_err(ServiceError::Wake)?);
     let (req_tx, req_rx) = ring::channel::<(u64, Request)>(32);
     let (rep_tx, rep_rx) = ring::channel::<(u64, Reply)>(32);
     let ipc_stop = Arc::new(AtomicBool::new(false));
@@ -154,20 +163,26 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         let stop = Arc::clone(&ipc_stop);
         let lease_s = cfg.link.lease_s;
         let period_ns = (1e9 / cfg.control_loop.rate_hz) as u64;
+        let queues = Queues {
+            snapshots: snap_rx,
+            arrivals: arr_rx,
+            requests: req_tx,
+            replies: rep_rx,
+            wake: Arc::clone(&wake),
+        };
         std::thread::Builder::new()
             .name("himha-ipc".into())
             .spawn(move || {
-                let mut b =
-                    match Bridge::new(&instance, snap_rx, req_tx, rep_rx, lease_s, period_ns) {
-                        Ok(b) => {
-                            let _ = ready_tx.send(Ok(()));
-                            b
-                        }
-                        Err(e) => {
-                            let _ = ready_tx.send(Err(e));
-                            return None;
-                        }
-                    };
+                let mut b = match Bridge::new(&instance, queues, lease_s, period_ns) {
+                    Ok(b) => {
+                        let _ = ready_tx.send(Ok(()));
+                        b
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return None;
+                    }
+                };
                 b.run(&stop);
                 Some(b.finish())
             })
@@ -184,6 +199,8 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         controller,
         period_ns,
         snapshots: snap_tx,
+        arrivals: arr_tx,
+        wake: Arc::clone(&wake),
         requests: req_rx,
         replies: rep_tx,
         stop: Arc::clone(&opts.stop),
@@ -218,6 +235,7 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         .join()
         .map_err(|_| ServiceError::Thread("the real-time thread panicked".into()))?;
     ipc_stop.store(true, Ordering::Relaxed);
+    wake.signal();
     let bridged = bridge
         .join()
         .map_err(|_| ServiceError::Thread("the IPC thread panicked".into()))?;
@@ -237,6 +255,7 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         modes: b.modes,
         trips: b.trips,
         requests: b.requests,
+        ipc_wakeups: b.wakeups,
         contract,
         realtime_notes,
     })
@@ -252,6 +271,16 @@ struct Bridged {
     modes: Vec<(f64, Mode)>,
     trips: Vec<TripRecord>,
     requests: u64,
+    wakeups: u64,
+}
+
+/// The loop's side of the IPC thread.
+struct Queues {
+    snapshots: ring::Consumer<LocoState>,
+    arrivals: ring::Consumer<StateArrival>,
+    requests: ring::Producer<(u64, Request)>,
+    replies: ring::Consumer<(u64, Reply)>,
+    wake: Arc<Wake>,
 }
 
 /// The IPC thread: iceoryx2 on one side, the loop's queues on the other.
@@ -259,10 +288,15 @@ struct Bridge {
     instance: String,
     _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
     publisher: ipcsvc::StatePublisher,
+    arrival_publisher: ipcsvc::ArrivalPublisher,
+    state_ready: ipcsvc::EventNotifier,
     server: ipcsvc::CommandServer,
+    command_ready: ipcsvc::EventListener,
     snapshots: ring::Consumer<LocoState>,
+    arrivals: ring::Consumer<StateArrival>,
     requests: ring::Producer<(u64, Request)>,
     replies: ring::Consumer<(u64, Reply)>,
+    wake: Arc<Wake>,
     pending: Vec<(u64, PendingCommand)>,
     next_id: u64,
     default_lease_s: f32,
@@ -274,27 +308,35 @@ struct Bridge {
 }
 
 const MAX_EVENTS: usize = 500;
+/// The longest sleep of the IPC thread with no wake-up (the loop wakes it every period).
+const IPC_IDLE: Duration = Duration::from_millis(100);
 
 impl Bridge {
     fn new(
         instance: &str,
-        snapshots: ring::Consumer<LocoState>,
-        requests: ring::Producer<(u64, Request)>,
-        replies: ring::Consumer<(u64, Reply)>,
+        q: Queues,
         default_lease_s: f32,
         period_ns: u64,
     ) -> Result<Bridge, IpcError> {
         let node = ipcsvc::node(instance, "himha_service")?;
         let publisher = ipcsvc::state_publisher(&node, instance)?;
+        let arrival_publisher = ipcsvc::arrival_publisher(&node, instance)?;
+        let state_ready = ipcsvc::ready_notifier(&node, instance, ipcsvc::STATE_READY)?;
         let server = ipcsvc::command_server(&node, instance)?;
+        let command_ready = ipcsvc::ready_listener(&node, instance, ipcsvc::COMMAND_READY)?;
         Ok(Bridge {
             instance: instance.to_owned(),
             _node: node,
             publisher,
+            arrival_publisher,
+            state_ready,
             server,
-            snapshots,
-            requests,
-            replies,
+            command_ready,
+            snapshots: q.snapshots,
+            arrivals: q.arrivals,
+            requests: q.requests,
+            replies: q.replies,
+            wake: q.wake,
             pending: Vec::new(),
             next_id: 1,
             default_lease_s,
@@ -308,6 +350,7 @@ impl Bridge {
                 modes: Vec::new(),
                 trips: Vec::new(),
                 requests: 0,
+                wakeups: 0,
             },
             reported_rejections: 0,
             reported_old_firmware: false,
@@ -317,14 +360,36 @@ impl Bridge {
 
     fn run(&mut self, stop: &AtomicBool) {
         tracing::debug!(instance = %self.instance, "IPC ready");
+        let fds = [self.wake.fd(), ipcsvc::listener_fd(&self.command_ready)];
         while !stop.load(Ordering::Relaxed) {
+            if let Err(e) = wake::wait_readable(&fds, IPC_IDLE) {
+                tracing::warn!("IPC thread wait: {e}");
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            self.out.wakeups += 1;
+            self.wake.clear();
+            ipcsvc::clear_listener(&self.command_ready);
             self.serve_requests();
-            self.drain_snapshots();
-            std::thread::sleep(Duration::from_micros(500));
+            self.publish();
         }
         // Whatever the loop produced before it ended.
-        self.drain_snapshots();
+        self.publish();
         self.serve_requests();
+    }
+
+    /// Arrivals first (the UAV waits for them), then the tick snapshots; one notification.
+    fn publish(&mut self) {
+        let mut any = false;
+        while let Some(a) = self.arrivals.pop() {
+            any = true;
+            if self.arrival_publisher.send_copy(a).is_err() {
+                self.publish_errors += 1;
+            }
+        }
+        any |= self.drain_snapshots();
+        if any && self.state_ready.notify().is_err() {
+            self.publish_errors += 1;
+        }
     }
 
     fn finish(self) -> Bridged {
@@ -415,13 +480,16 @@ impl Bridge {
         })
     }
 
-    fn drain_snapshots(&mut self) {
+    fn drain_snapshots(&mut self) -> bool {
+        let mut any = false;
         while let Some(s) = self.snapshots.pop() {
+            any = true;
             if self.publisher.send_copy(s).is_err() {
                 self.publish_errors += 1;
             }
             self.observe(&s);
         }
+        any
     }
 
     fn event(&mut self, line: String) {

@@ -4,5 +4,6 @@
 pub mod ring;
 pub mod service;
 pub mod types;
+pub mod wake;
 
-pub use types::{CommandMsg, LocoState, ReplyMsg};
+pub use types::{CommandMsg, LocoState, ReplyMsg, StateArrival};

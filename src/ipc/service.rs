@@ -1,14 +1,21 @@
 //! The iceoryx2 services of one himha instance, built the same way by every process:
-//! `himha/<instance>/state` (publish-subscribe, [`LocoState`], every tick) and
-//! `himha/<instance>/command` (request-response, [`CommandMsg`] -> [`ReplyMsg`]) and, where a
-//! simulated plant runs, `himha/<instance>/truth` (publish-subscribe, [`PlantTruth`]).
+//! `himha/<instance>/state` (publish-subscribe, [`LocoState`], every tick),
+//! `himha/<instance>/arrival` (publish-subscribe, [`StateArrival`], each robot state as it
+//! arrived), `himha/<instance>/command` (request-response, [`CommandMsg`] -> [`ReplyMsg`]) and,
+//! where a simulated plant runs, `himha/<instance>/truth` (publish-subscribe, [`PlantTruth`]).
+//! Two event services carry the wake-ups, so nobody polls: `himha/<instance>/state_ready`
+//! (the service notifies after publishing states or arrivals) and
+//! `himha/<instance>/command_ready` (a client notifies after sending a request).
 //! Each instance has its own shared-memory prefix and root folder, so several services (and
 //! parallel tests) on one machine never see each other.
 
 use std::time::{Duration, Instant};
 
 use iceoryx2::active_request::ActiveRequest;
-use iceoryx2::port::client::Client;
+use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::client::{Client, RequestSendError};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::server::Server;
 use iceoryx2::port::subscriber::Subscriber;
@@ -16,15 +23,41 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 
-use crate::ipc::types::{CommandMsg, LocoState, PlantTruth, ReplyMsg};
+use crate::ipc::types::{CommandMsg, LocoState, PlantTruth, ReplyMsg, StateArrival};
 
 pub type StatePublisher = Publisher<ipc::Service, LocoState, ()>;
 pub type StateSubscriber = Subscriber<ipc::Service, LocoState, ()>;
 pub type TruthPublisher = Publisher<ipc::Service, PlantTruth, ()>;
 pub type TruthSubscriber = Subscriber<ipc::Service, PlantTruth, ()>;
+pub type ArrivalPublisher = Publisher<ipc::Service, StateArrival, ()>;
+pub type ArrivalSubscriber = Subscriber<ipc::Service, StateArrival, ()>;
 pub type CommandServer = Server<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
-pub type CommandClient = Client<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
 pub type PendingCommand = ActiveRequest<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
+pub type PendingReply = PendingResponse<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
+pub type EventNotifier = Notifier<ipc::Service>;
+pub type EventListener = Listener<ipc::Service>;
+
+/// A client of the command service that wakes the service after each request.
+pub struct CommandClient {
+    client: Client<ipc::Service, CommandMsg, (), ReplyMsg, ()>,
+    ready: EventNotifier,
+}
+
+impl std::fmt::Debug for CommandClient {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("CommandClient")
+    }
+}
+
+impl CommandClient {
+    /// Sends a request and notifies `command_ready` (a failed notification only delays the
+    /// request to the service's next wake-up, at most one loop period).
+    pub fn send_copy(&self, msg: CommandMsg) -> Result<PendingReply, RequestSendError> {
+        let pending = self.client.send_copy(msg)?;
+        let _ = self.ready.notify();
+        Ok(pending)
+    }
+}
 
 /// An IPC failure, with what was being done.
 #[derive(Debug, thiserror::Error)]
@@ -75,6 +108,67 @@ fn state_name(instance: &str) -> Result<ServiceName, IpcError> {
 
 fn command_name(instance: &str) -> Result<ServiceName, IpcError> {
     ServiceName::new(&format!("himha/{instance}/command")).map_err(iox("service name"))
+}
+
+fn service_name(instance: &str, what: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(&format!("himha/{instance}/{what}")).map_err(iox("service name"))
+}
+
+/// Notifiers and listeners of an event service are few: the service, the link, a CLI command.
+const MAX_EVENT_PORTS: usize = 16;
+
+fn event_service(
+    node: &Node<ipc::Service>,
+    instance: &str,
+    what: &'static str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+    node.service_builder(&service_name(instance, what)?)
+        .event()
+        .max_notifiers(MAX_EVENT_PORTS)
+        .max_listeners(MAX_EVENT_PORTS)
+        .open_or_create()
+        .map_err(iox(what))
+}
+
+/// The event the service notifies after publishing states or arrivals.
+pub const STATE_READY: &str = "state_ready";
+/// The event a client notifies after sending a request.
+pub const COMMAND_READY: &str = "command_ready";
+
+/// A notifier of [`STATE_READY`] or [`COMMAND_READY`].
+pub fn ready_notifier(
+    node: &Node<ipc::Service>,
+    instance: &str,
+    event: &'static str,
+) -> Result<EventNotifier, IpcError> {
+    event_service(node, instance, event)?
+        .notifier_builder()
+        .create()
+        .map_err(iox(event))
+}
+
+/// A listener of [`STATE_READY`] or [`COMMAND_READY`]: its descriptor becomes readable when
+/// the event is notified.
+pub fn ready_listener(
+    node: &Node<ipc::Service>,
+    instance: &str,
+    event: &'static str,
+) -> Result<EventListener, IpcError> {
+    event_service(node, instance, event)?
+        .listener_builder()
+        .create()
+        .map_err(iox(event))
+}
+
+/// The descriptor of a listener, for `ipc::wake::wait_readable` beside other descriptors.
+pub fn listener_fd(listener: &EventListener) -> std::os::fd::RawFd {
+    // SAFETY: only used to wait on while the listener lives; never closed or stored by us.
+    unsafe { listener.file_descriptor().native_handle() }
+}
+
+/// Takes a listener's pending notifications (they only say "look now").
+pub fn clear_listener(listener: &EventListener) {
+    let _ = listener.try_wait(|_| {});
 }
 
 /// State service settings: a late subscriber gets the newest sample; a slow subscriber loses
@@ -139,6 +233,33 @@ pub fn state_publisher(
         &state_name(instance)?,
         ["state service", "state publisher"],
     )
+}
+
+/// The arrivals' publishing side, for the service itself.
+pub fn arrival_publisher(
+    node: &Node<ipc::Service>,
+    instance: &str,
+) -> Result<ArrivalPublisher, IpcError> {
+    latest_publisher(
+        node,
+        &service_name(instance, "arrival")?,
+        ["arrival service", "arrival publisher"],
+    )
+}
+
+/// A subscriber to the arrivals of a running service (`buffer` samples kept, oldest dropped).
+pub fn arrival_subscriber(
+    node: &Node<ipc::Service>,
+    instance: &str,
+    buffer: usize,
+) -> Result<ArrivalSubscriber, IpcError> {
+    latest_subscriber(
+        node,
+        &service_name(instance, "arrival")?,
+        buffer,
+        ["open arrival service", "arrival subscriber"],
+    )?
+    .ok_or_else(|| IpcError::NoService(instance.to_owned()))
 }
 
 /// A subscriber to the state of a running service (`buffer` samples kept, oldest dropped).
@@ -219,7 +340,12 @@ pub fn command_client(
         }
         Err(e) => return Err(iox("open command service")(e)),
     };
-    svc.client_builder().create().map_err(iox("command client"))
+    let client = svc
+        .client_builder()
+        .create()
+        .map_err(iox("command client"))?;
+    let ready = ready_notifier(node, instance, COMMAND_READY)?;
+    Ok(CommandClient { client, ready })
 }
 
 /// Sends one request and waits for the reply.

@@ -17,7 +17,8 @@ pub struct LocoState {
     pub tick: u64,
     /// Monotonic time since the service started, ns.
     pub time_ns: u64,
-    /// UTC time of the state frame this tick used, ns since the Unix epoch (0 = none).
+    /// Arrival time of the state frame this tick used (the kernel's receive time stamp), ns
+    /// since the Unix epoch (0 = none).
     pub state_utc_ns: u64,
     /// The robot's own time stamp of that frame.
     pub robot_tick: u32,
@@ -147,6 +148,32 @@ impl Default for LocoState {
             send_errors: 0,
         }
     }
+}
+
+/// A robot state as it arrived, handed over by the loop thread as soon as it has read it
+/// (between ticks, before the tick that will use it): what the UAV link streams. Published on
+/// `himha/<instance>/arrival`.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("himha::StateArrival_v1")]
+pub struct StateArrival {
+    /// Arrivals handed over since the service started (from 0).
+    pub seq: u64,
+    /// Kernel receive time of the datagram (`SO_TIMESTAMPNS`), ns since the Unix epoch.
+    pub arrival_utc_ns: u64,
+    /// The first loop tick that uses it (`LocoState.tick`).
+    pub first_tick: u64,
+    /// The robot's own time stamp of the frame.
+    pub robot_tick: u32,
+    /// Mode and D of the last tick.
+    pub mode: u8,
+    pub docking: u8,
+    pub _pad: [u8; 2],
+    pub quaternion_wxyz: [f32; 4],
+    pub gyroscope_radps: [f32; 3],
+    pub accelerometer_mps2: [f32; 3],
+    /// The policy's newest body-frame velocity estimate (last tick's), m/s.
+    pub est_vel_mps: [f32; 3],
 }
 
 /// Request kinds on the command service.

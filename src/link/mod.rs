@@ -16,6 +16,7 @@ use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::{Sample, SampleKind};
 
 use crate::config::LinkConfig;
+use crate::ipc::wake::Wake;
 
 pub mod calm;
 pub mod cdr;
@@ -215,6 +216,7 @@ impl Outputs {
         cfg: &LinkConfig,
         tx: SyncSender<UavRequest>,
         counters: Arc<Counters>,
+        wake: Arc<Wake>,
     ) -> Result<Outputs, LinkError> {
         // State: newest wins (Drop), no batching, ahead of bulk traffic.
         let state = |key: &str, schema: &str| {
@@ -246,7 +248,7 @@ impl Outputs {
         let key = cfg.request_key.clone();
         let requests = session
             .declare_subscriber(cfg.request_key.clone())
-            .callback(move |s: Sample| on_request(&s, &key, &tx, &counters))
+            .callback(move |s: Sample| on_request(&s, &key, &tx, &counters, &wake))
             .wait()
             .map_err(declare_err(&cfg.request_key))?;
         Ok(Outputs {
@@ -287,7 +289,7 @@ impl Outputs {
 }
 
 /// On zenoh's receive thread: check, count, hand over. Never blocks.
-fn on_request(s: &Sample, key: &str, tx: &SyncSender<UavRequest>, c: &Counters) {
+fn on_request(s: &Sample, key: &str, tx: &SyncSender<UavRequest>, c: &Counters, wake: &Wake) {
     Counters::add(&c.received);
     if s.kind() == SampleKind::Delete {
         let n = Counters::add(&c.malformed);
@@ -314,7 +316,8 @@ fn on_request(s: &Sample, key: &str, tx: &SyncSender<UavRequest>, c: &Counters) 
                 on,
                 at: Instant::now(),
             }) {
-                Ok(()) | Err(TrySendError::Disconnected(_)) => {}
+                Ok(()) => wake.signal(),
+                Err(TrySendError::Disconnected(_)) => {}
                 Err(TrySendError::Full(_)) => {
                     let n = Counters::add(&c.queue_full);
                     if worth_logging(n) {
@@ -363,6 +366,7 @@ pub fn spawn(
         file: cfg.zenoh_config.as_deref(),
     })?;
     let counters = Arc::new(Counters::default());
+    let wake = Arc::new(Wake::new().map_err(|e| LinkError::Thread(format!("eventfd: {e}")))?);
     let (tx, rx) = mpsc::sync_channel(REQUEST_QUEUE);
     let mut opener = None;
     let outputs = match zenoh::open(zcfg.clone()).wait() {
@@ -371,6 +375,7 @@ pub fn spawn(
             cfg,
             tx.clone(),
             Arc::clone(&counters),
+            Arc::clone(&wake),
         )?),
         Err(e) if cfg.mode == "client" => {
             tracing::warn!("zenoh router not reachable yet ({e}); retrying in the background");
@@ -379,6 +384,7 @@ pub fn spawn(
                 cfg.clone(),
                 tx.clone(),
                 Arc::clone(&counters),
+                Arc::clone(&wake),
                 Arc::clone(&stop),
             )?);
             None
@@ -395,7 +401,7 @@ pub fn spawn(
             "UAV link up"
         );
     }
-    let w = worker::Worker::new(cfg, instance, stop, counters, rx, outputs, opener);
+    let w = worker::Worker::new(cfg, instance, stop, counters, (rx, wake), outputs, opener);
     std::thread::Builder::new()
         .name("himha-link".into())
         .spawn(move || w.run())

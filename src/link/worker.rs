@@ -1,10 +1,12 @@
 //! The link thread: reads states from the IPC, forwards docking requests to the service,
-//! publishes to the UAV at the configured rate.
+//! publishes to the UAV at the configured rate. It sleeps until something is due: a request
+//! (the zenoh callback's eventfd), a new arrival while a publication waits for one (the
+//! service's `state_ready` event), or its next timer.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender};
+use std::sync::mpsc::{self, Receiver, SyncSender};
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::{Node, ipc};
@@ -12,8 +14,11 @@ use zenoh::Wait;
 
 use crate::config::LinkConfig;
 use crate::control::Mode;
-use crate::ipc::service::{self as ipcsvc, CommandClient, StateSubscriber};
-use crate::ipc::types::{CommandMsg, LocoState, ReplyMsg, kind};
+use crate::ipc::service::{
+    self as ipcsvc, ArrivalSubscriber, CommandClient, EventListener, PendingReply, StateSubscriber,
+};
+use crate::ipc::types::{CommandMsg, LocoState, StateArrival, kind};
+use crate::ipc::wake::{self, Wake};
 use crate::link::calm::{CalmParams, CalmWindow, roll_pitch};
 use crate::link::cdr::{Imu, Stamp, TwistStamped};
 use crate::link::status::{DockingStatus, StatusFormat};
@@ -29,8 +34,10 @@ const IPC_RETRY: Duration = Duration::from_millis(200);
 const IPC_SILENCE: Duration = Duration::from_millis(500);
 /// No new state for this long: drop the ports and open them again.
 const IPC_REOPEN: Duration = Duration::from_secs(1);
-/// States buffered in the subscriber between two polls (0.5 s at 500 Hz).
+/// States buffered in the subscriber between two wake-ups (0.5 s at 500 Hz).
 const STATE_BUFFER: usize = 256;
+/// Arrivals buffered: only the newest counts.
+const ARRIVAL_BUFFER: usize = 8;
 /// The service takes 4 active requests per client; one is kept free.
 const MAX_IN_FLIGHT: usize = 3;
 /// Requests waiting for the service at most (alternating on/off while it is away).
@@ -38,17 +45,12 @@ const MAX_QUEUED: usize = 64;
 const REPLY_TIMEOUT: Duration = Duration::from_secs(1);
 const OFF_REPEAT: Duration = Duration::from_millis(100);
 const OFF_GIVE_UP: Duration = Duration::from_secs(5);
-/// The longest sleep of the thread when nothing is due.
-const IDLE_POLL: Duration = Duration::from_millis(5);
-/// The poll while a publication waits for a new state.
-const DUE_POLL: Duration = Duration::from_micros(250);
+/// The longest sleep of the thread when nothing is due (IPC retries, silence, request repeats).
+const IDLE_MAX: Duration = Duration::from_millis(50);
 const CLOSE_BOUND: Duration = Duration::from_secs(2);
 /// Typical encoded sizes (a buffer per message: zenoh keeps the bytes it is given).
 const IMU_BYTES: usize = 384;
 const STATUS_BYTES: usize = 512;
-
-type PendingReply =
-    iceoryx2::pending_response::PendingResponse<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
 
 /// Everything the thread starts with (Send; the iceoryx2 ports are made on the thread).
 pub(super) struct Worker {
@@ -57,6 +59,8 @@ pub(super) struct Worker {
     stop: Arc<AtomicBool>,
     counters: Arc<Counters>,
     requests: Receiver<UavRequest>,
+    /// Signalled by the zenoh callback after each request it queued.
+    request_wake: Arc<Wake>,
     outputs: Option<Outputs>,
     opener: Option<Receiver<Outputs>>,
 }
@@ -67,6 +71,7 @@ pub(super) fn open_in_background(
     cfg: LinkConfig,
     tx: SyncSender<UavRequest>,
     counters: Arc<Counters>,
+    request_wake: Arc<Wake>,
     stop: Arc<AtomicBool>,
 ) -> Result<Receiver<Outputs>, LinkError> {
     let (out_tx, out_rx) = mpsc::channel();
@@ -84,7 +89,7 @@ pub(super) fn open_in_background(
                 attempts += 1;
                 match zenoh::open(zcfg.clone()).wait() {
                     Ok(session) => {
-                        match Outputs::declare(session, &cfg, tx, counters) {
+                        match Outputs::declare(session, &cfg, tx, counters, request_wake) {
                             Ok(o) => {
                                 tracing::info!(attempts, "UAV link up (zenoh router reached)");
                                 let _ = out_tx.send(o);
@@ -110,7 +115,7 @@ impl Worker {
         instance: &str,
         stop: Arc<AtomicBool>,
         counters: Arc<Counters>,
-        requests: Receiver<UavRequest>,
+        (requests, request_wake): (Receiver<UavRequest>, Arc<Wake>),
         outputs: Option<Outputs>,
         opener: Option<Receiver<Outputs>>,
     ) -> Worker {
@@ -120,6 +125,7 @@ impl Worker {
             stop,
             counters,
             requests,
+            request_wake,
             outputs,
             opener,
         }
@@ -132,6 +138,7 @@ impl Worker {
             stop,
             counters,
             requests,
+            request_wake,
             outputs,
             opener,
         } = self;
@@ -155,12 +162,17 @@ impl Worker {
         };
         let mut next_pub = Instant::now();
         let mut next_status = Instant::now();
-        // While a publication waits: for a state newer than this stamp, until this instant.
+        // While a publication waits: for an arrival newer than this stamp, until this instant.
         let mut due: Option<(u64, Instant)> = None;
         while !stop.load(Ordering::Relaxed) {
             let now = Instant::now();
             l.poll_opener();
             l.ipc.maintain(now, &mut l.fwd, &mut l.report);
+            // Cleared before reading: a notification from now on is for data not read yet.
+            request_wake.clear();
+            if let Some(listener) = &l.ipc.ready {
+                ipcsvc::clear_listener(listener);
+            }
             l.ipc.drain(&mut l.calm, &mut l.report);
             while let Ok(r) = requests.try_recv() {
                 // Each request goes out at once; only a backlog is merged.
@@ -174,9 +186,9 @@ impl Worker {
             let streaming = l.cfg.publish_always || l.ipc.current().is_some_and(|s| s.docking != 0);
             if now >= next_pub {
                 // Publish the next frame to arrive, not the one already waiting: the UAV
-                // gets the freshest data (a fresh frame comes every loop tick).
+                // gets the freshest data (a fresh frame comes every loop period).
                 // At high rates the wait is cut short (half a period) to keep the rate.
-                let newest = l.ipc.current().map_or(0, |s| s.state_utc_ns);
+                let newest = l.ipc.arrival().map_or(0, |a| a.arrival_utc_ns);
                 due = streaming.then_some((newest, now + l.period / 2));
                 next_pub += l.period;
                 if next_pub < now {
@@ -189,11 +201,11 @@ impl Worker {
             }
             let mut status_now = l.status_changed();
             if let Some((after, give_up)) = due
-                && let Some(s) = l.ipc.current().copied()
-                && s.state_utc_ns > l.last_imu_utc_ns
-                && (s.state_utc_ns > after || now >= give_up)
+                && let Some(a) = l.ipc.arrival().copied()
+                && a.arrival_utc_ns > l.last_imu_utc_ns
+                && (a.arrival_utc_ns > after || now >= give_up)
             {
-                l.publish_state(&s);
+                l.publish_imu(&a);
                 due = None;
                 status_now = true;
             }
@@ -208,25 +220,20 @@ impl Worker {
                 next_status = now + period.unwrap_or(Duration::from_secs(3600));
             }
 
-            let until_next = next_pub.min(next_status).saturating_duration_since(now);
-            let wait = if due.is_some() {
-                DUE_POLL
-            } else {
-                until_next.clamp(Duration::from_micros(200), IDLE_POLL)
-            };
-            match requests.recv_timeout(wait) {
-                Ok(r) => {
-                    l.fwd.accept(r, &mut l.report);
-                    l.fwd.pump(
-                        Instant::now(),
-                        l.ipc.client.as_ref(),
-                        l.ipc.current(),
-                        &mut l.report,
-                    );
+            let mut until = next_pub.min(next_status);
+            // The service's notifications matter only while a publication waits for a state.
+            let mut fds = [request_wake.fd(), -1];
+            if let Some((_, give_up)) = due {
+                until = until.min(give_up);
+                if let Some(listener) = &l.ipc.ready {
+                    fds[1] = ipcsvc::listener_fd(listener);
                 }
-                Err(RecvTimeoutError::Timeout) => {}
-                // No request subscriber (yet): nothing can arrive, just wait.
-                Err(RecvTimeoutError::Disconnected) => std::thread::sleep(wait),
+            }
+            let wait = until.saturating_duration_since(now).min(IDLE_MAX);
+            let n = if fds[1] < 0 { 1 } else { 2 };
+            if let Err(e) = wake::wait_readable(&fds[..n], wait) {
+                tracing::warn!("UAV link: wait: {e}");
+                std::thread::sleep(wait);
             }
         }
         // Last words: what the UAV should see when the link goes away.
@@ -305,9 +312,10 @@ impl Link {
         }
     }
 
-    fn publish_state(&mut self, s: &LocoState) {
-        self.last_imu_utc_ns = s.state_utc_ns;
-        let stamp = Stamp::from_utc_ns(s.state_utc_ns);
+    /// The IMU and velocity messages of one arrival, stamped with its kernel receive time.
+    fn publish_imu(&mut self, s: &StateArrival) {
+        self.last_imu_utc_ns = s.arrival_utc_ns;
+        let stamp = Stamp::from_utc_ns(s.arrival_utc_ns);
         let [w, x, y, z] = s.quaternion_wxyz.map(f64::from);
         let gyro = s.gyroscope_radps.map(f64::from);
         let imu = Imu {
@@ -399,10 +407,15 @@ struct Ipc {
     instance: String,
     node: Option<Node<ipc::Service>>,
     sub: Option<StateSubscriber>,
+    arrivals: Option<ArrivalSubscriber>,
+    /// `state_ready`: readable when the service has published.
+    ready: Option<EventListener>,
     client: Option<CommandClient>,
     next_try: Instant,
     opened_at: Instant,
     latest: Option<Box<LocoState>>,
+    /// The newest arrival read.
+    arrival: Option<StateArrival>,
     last_key: (u64, u64),
     last_new: Option<Instant>,
     alive: bool,
@@ -416,10 +429,13 @@ impl Ipc {
             instance: instance.to_owned(),
             node: None,
             sub: None,
+            arrivals: None,
+            ready: None,
             client: None,
             next_try: now,
             opened_at: now,
             latest: None,
+            arrival: None,
             last_key: (u64::MAX, u64::MAX),
             last_new: None,
             alive: false,
@@ -430,6 +446,11 @@ impl Ipc {
     /// The newest state while the service is seen.
     fn current(&self) -> Option<&LocoState> {
         self.latest.as_deref().filter(|_| self.alive)
+    }
+
+    /// The newest arrival while the service is seen.
+    fn arrival(&self) -> Option<&StateArrival> {
+        self.arrival.as_ref().filter(|_| self.alive)
     }
 
     fn maintain(&mut self, now: Instant, fwd: &mut Forwarder, report: &mut LinkReport) {
@@ -445,6 +466,8 @@ impl Ipc {
             // Whatever the service left behind, start again from nothing.
             fwd.abandon(report);
             self.sub = None;
+            self.arrivals = None;
+            self.ready = None;
             self.client = None;
             self.next_try = now;
         }
@@ -463,9 +486,20 @@ impl Ipc {
         }
         let node = self.node.as_ref().expect("just made");
         if self.sub.is_none() {
-            match ipcsvc::state_subscriber(node, &self.instance, STATE_BUFFER) {
-                Ok(s) => {
+            let ports =
+                ipcsvc::state_subscriber(node, &self.instance, STATE_BUFFER).and_then(|s| {
+                    let a = ipcsvc::arrival_subscriber(node, &self.instance, ARRIVAL_BUFFER)?;
+                    Ok((
+                        s,
+                        a,
+                        ipcsvc::ready_listener(node, &self.instance, ipcsvc::STATE_READY)?,
+                    ))
+                });
+            match ports {
+                Ok((s, a, r)) => {
                     self.sub = Some(s);
+                    self.arrivals = Some(a);
+                    self.ready = Some(r);
                     self.opened_at = now;
                 }
                 Err(e) => {
@@ -484,8 +518,30 @@ impl Ipc {
         }
     }
 
-    /// Reads every new state; the calm window sees all of them.
+    /// Reads every new state (the calm window sees all of them) and the newest arrival.
     fn drain(&mut self, calm: &mut CalmWindow, report: &mut LinkReport) {
+        if let Some(sub) = &self.arrivals {
+            loop {
+                match sub.receive() {
+                    Ok(Some(sample)) => {
+                        let a = *sample.payload();
+                        // The history sample repeats one already read.
+                        if self
+                            .arrival
+                            .is_none_or(|b| a.arrival_utc_ns > b.arrival_utc_ns)
+                        {
+                            self.arrival = Some(a);
+                        }
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!("UAV link: arrival receive: {e}");
+                        self.arrivals = None;
+                        break;
+                    }
+                }
+            }
+        }
         let Some(sub) = &self.sub else {
             return;
         };

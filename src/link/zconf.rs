@@ -54,6 +54,18 @@ pub fn build(s: &ZenohSettings<'_>) -> Result<zenoh::Config, LinkError> {
     Ok(c)
 }
 
+/// A peer that listens nowhere and only connects to `connect`, scouting off: the UAV's side of
+/// a loopback test or bench.
+pub fn connect_only(connect: &[String]) -> Result<zenoh::Config, LinkError> {
+    build(&ZenohSettings {
+        mode: "peer",
+        listen: &[],
+        connect,
+        multicast_scouting: false,
+        file: None,
+    })
+}
+
 /// Merges a json5 file over `c`: every leaf of the file replaces the same key; arrays are
 /// leaves (a file's `access_control/rules` replaces the list, it is not appended to).
 pub fn merge_file(c: &mut zenoh::Config, path: &Path) -> Result<(), LinkError> {
