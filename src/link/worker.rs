@@ -224,7 +224,10 @@ impl Worker {
             // The service's notifications matter only while a publication waits for a state.
             let mut fds = [request_wake.fd(), -1];
             if let Some((_, give_up)) = due {
-                until = until.min(give_up);
+                // Past the give-up, any new arrival goes out as soon as it comes.
+                if give_up > now {
+                    until = until.min(give_up);
+                }
                 if let Some(listener) = &l.ipc.ready {
                     fds[1] = ipcsvc::listener_fd(listener);
                 }
