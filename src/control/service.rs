@@ -319,11 +319,12 @@ impl Bridge {
         period_ns: u64,
     ) -> Result<Bridge, IpcError> {
         let node = ipcsvc::node(instance, "himha_service")?;
+        // The events first: whoever finds the state or command service then only opens them.
+        let state_ready = ipcsvc::ready_notifier(&node, instance, ipcsvc::STATE_READY)?;
+        let command_ready = ipcsvc::ready_listener(&node, instance, ipcsvc::COMMAND_READY)?;
         let publisher = ipcsvc::state_publisher(&node, instance)?;
         let arrival_publisher = ipcsvc::arrival_publisher(&node, instance)?;
-        let state_ready = ipcsvc::ready_notifier(&node, instance, ipcsvc::STATE_READY)?;
         let server = ipcsvc::command_server(&node, instance)?;
-        let command_ready = ipcsvc::ready_listener(&node, instance, ipcsvc::COMMAND_READY)?;
         Ok(Bridge {
             instance: instance.to_owned(),
             _node: node,

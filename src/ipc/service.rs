@@ -40,7 +40,9 @@ pub type EventListener = Listener<ipc::Service>;
 /// A client of the command service that wakes the service after each request.
 pub struct CommandClient {
     client: Client<ipc::Service, CommandMsg, (), ReplyMsg, ()>,
-    ready: EventNotifier,
+    /// None if the event could not be opened: requests then wait for the service's next
+    /// wake-up (at most one loop period).
+    ready: Option<EventNotifier>,
 }
 
 impl std::fmt::Debug for CommandClient {
@@ -54,7 +56,9 @@ impl CommandClient {
     /// request to the service's next wake-up, at most one loop period).
     pub fn send_copy(&self, msg: CommandMsg) -> Result<PendingReply, RequestSendError> {
         let pending = self.client.send_copy(msg)?;
-        let _ = self.ready.notify();
+        if let Some(ready) = &self.ready {
+            let _ = ready.notify();
+        }
         Ok(pending)
     }
 }
@@ -344,7 +348,7 @@ pub fn command_client(
         .client_builder()
         .create()
         .map_err(iox("command client"))?;
-    let ready = ready_notifier(node, instance, COMMAND_READY)?;
+    let ready = ready_notifier(node, instance, COMMAND_READY).ok();
     Ok(CommandClient { client, ready })
 }
 
