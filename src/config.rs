@@ -64,6 +64,10 @@ pub struct LoopConfig {
     /// CPUs to pin the loop thread to; empty = no pinning.
     pub cpu_affinity: Vec<usize>,
     pub mlockall: bool,
+    /// Holds `/dev/cpu_dma_latency` at this many µs while the service runs (0: the CPUs never
+    /// enter an idle state deeper than polling); -1 leaves it alone. Deep idle states make
+    /// every wake-up late and every policy step start on cold caches; polling costs power.
+    pub cpu_dma_latency_us: i32,
     /// Refuse to start when a real-time request above is refused (otherwise warn loudly).
     pub realtime_required: bool,
 }
@@ -384,6 +388,7 @@ impl Default for LoopConfig {
             sched_fifo_priority: 0,
             cpu_affinity: Vec::new(),
             mlockall: false,
+            cpu_dma_latency_us: -1,
             realtime_required: false,
         }
     }
@@ -724,6 +729,12 @@ impl Config {
             l.sched_fifo_priority as f64,
             0.0,
             99.0,
+        );
+        p.range(
+            "loop.cpu_dma_latency_us",
+            l.cpu_dma_latency_us as f64,
+            -1.0,
+            10_000.0,
         );
 
         let j = &self.joints;

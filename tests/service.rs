@@ -914,3 +914,40 @@ fn the_sim_summary_says_where_the_time_went_beside_the_machines_floor() {
     );
     assert!(floor["late"].is_u64(), "{floor}");
 }
+
+#[test]
+fn the_cpu_idle_latency_limit_is_held_while_the_service_runs() {
+    fn held_us() -> Option<i32> {
+        let mut b = [0u8; 4];
+        std::io::Read::read_exact(
+            &mut std::fs::File::open("/dev/cpu_dma_latency").ok()?,
+            &mut b,
+        )
+        .ok()?;
+        Some(i32::from_ne_bytes(b))
+    }
+    let writable = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .is_ok();
+    let before = held_us();
+    let mut s = start(Setup {
+        extra_toml: "[loop]\ncpu_dma_latency_us = 0\n",
+        ..Setup::default()
+    });
+    if writable {
+        assert_eq!(held_us(), Some(0), "held at 0 while the service runs");
+    }
+    let child = s.child.take().unwrap();
+    // SAFETY: plain kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let out = child.wait_with_output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    if writable {
+        assert_eq!(held_us(), before, "released when the service ends");
+        assert!(!text.contains("cpu_dma_latency"), "{text}");
+    } else {
+        // Without the right to set it, the run says so (and starts: not required).
+        assert!(text.contains("cpu_dma_latency 0 us"), "{text}");
+    }
+}

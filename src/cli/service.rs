@@ -126,6 +126,13 @@ pub fn print_summary(s: &RunSummary) {
         c.overruns,
         c.snapshots_dropped
     );
+    println!(
+        "IPC thread: {} wake-ups ({:.2} a tick); {} arrivals and {} tick timings dropped",
+        s.ipc_wakeups,
+        s.ipc_wakeups as f64 / c.ticks.max(1) as f64,
+        c.arrivals_dropped,
+        c.timings_dropped
+    );
     let p = |name: &str, x: &himha::control::stats::Percentiles| println!("  {name:<18} {x}");
     p("tick compute", &s.compute);
     p("period", &s.period);

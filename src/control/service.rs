@@ -98,7 +98,8 @@ pub struct TripRecord {
     pub value: f32,
 }
 
-/// Applies SCHED_FIFO, CPU affinity and mlockall to the calling thread, as configured.
+/// Applies SCHED_FIFO, CPU affinity and mlockall to the calling thread, and the CPUs' idle
+/// latency limit to the machine, as configured.
 /// Returns what was refused (each refusal is also logged loudly by the caller).
 pub fn apply_realtime(cfg: &LoopConfig) -> Vec<String> {
     let mut refused = Vec::new();
@@ -122,6 +123,26 @@ pub fn apply_realtime(cfg: &LoopConfig) -> Vec<String> {
                     io::Error::last_os_error()
                 ));
             }
+        }
+    }
+    if cfg.cpu_dma_latency_us >= 0 {
+        // The kernel holds the request while the file stays open: for the whole process.
+        static DMA_LATENCY: std::sync::OnceLock<std::fs::File> = std::sync::OnceLock::new();
+        let held = std::fs::OpenOptions::new()
+            .write(true)
+            .open("/dev/cpu_dma_latency")
+            .and_then(|mut f| {
+                io::Write::write_all(&mut f, &cfg.cpu_dma_latency_us.to_ne_bytes())?;
+                Ok(f)
+            });
+        match held {
+            Ok(f) => {
+                let _ = DMA_LATENCY.set(f);
+            }
+            Err(e) => refused.push(format!(
+                "cpu_dma_latency {} us: {e} (needs root or write access to /dev/cpu_dma_latency)",
+                cfg.cpu_dma_latency_us
+            )),
         }
     }
     if cfg.sched_fifo_priority > 0 {
