@@ -342,12 +342,7 @@ struct Bridge {
     state_ready: ipcsvc::EventNotifier,
     server: ipcsvc::CommandServer,
     command_ready: ipcsvc::EventListener,
-    snapshots: ring::Consumer<LocoState>,
-    timings: ring::Consumer<TickTiming>,
-    arrivals: ring::Consumer<StateArrival>,
-    requests: ring::Producer<(u64, Request)>,
-    replies: ring::Consumer<(u64, Reply)>,
-    wake: Arc<Wake>,
+    q: Queues,
     pending: Vec<(u64, PendingCommand)>,
     next_id: u64,
     default_lease_s: f32,
@@ -387,12 +382,7 @@ impl Bridge {
             state_ready,
             server,
             command_ready,
-            snapshots: q.snapshots,
-            timings: q.timings,
-            arrivals: q.arrivals,
-            requests: q.requests,
-            replies: q.replies,
-            wake: q.wake,
+            q,
             pending: Vec::new(),
             next_id: 1,
             default_lease_s,
@@ -417,14 +407,14 @@ impl Bridge {
 
     fn run(&mut self, stop: &AtomicBool) {
         tracing::debug!(instance = %self.instance, "IPC ready");
-        let fds = [self.wake.fd(), ipcsvc::listener_fd(&self.command_ready)];
+        let fds = [self.q.wake.fd(), ipcsvc::listener_fd(&self.command_ready)];
         while !stop.load(Ordering::Relaxed) {
             if let Err(e) = wake::wait_readable(&fds, IPC_IDLE) {
                 tracing::warn!("IPC thread wait: {e}");
                 std::thread::sleep(Duration::from_millis(1));
             }
             self.out.wakeups += 1;
-            self.wake.clear();
+            self.q.wake.clear();
             ipcsvc::clear_listener(&self.command_ready);
             self.serve_requests();
             self.publish();
@@ -438,7 +428,7 @@ impl Bridge {
     /// Arrivals first (the UAV waits for them), then the tick snapshots; one notification.
     fn publish(&mut self) {
         let mut any = false;
-        while let Some(a) = self.arrivals.pop() {
+        while let Some(a) = self.q.arrivals.pop() {
             any = true;
             if self.arrival_publisher.send_copy(a).is_err() {
                 self.publish_errors += 1;
@@ -477,7 +467,7 @@ impl Bridge {
             };
             let id = self.next_id;
             self.next_id += 1;
-            match self.requests.push((id, req)) {
+            match self.q.requests.push((id, req)) {
                 Ok(()) => self.pending.push((id, active)),
                 Err(_) => {
                     let _ = active.send_copy(ReplyMsg::new(
@@ -488,7 +478,7 @@ impl Bridge {
                 }
             }
         }
-        while let Some((id, reply)) = self.replies.pop() {
+        while let Some((id, reply)) = self.q.replies.pop() {
             let text = reply.to_string();
             // Refreshes (a UAV renewing its lease) are not news; changes and refusals are.
             if reply.refused.is_some() {
@@ -540,14 +530,14 @@ impl Bridge {
 
     fn drain_snapshots(&mut self) -> bool {
         let mut any = false;
-        while let Some(s) = self.snapshots.pop() {
+        while let Some(s) = self.q.snapshots.pop() {
             any = true;
             if self.publisher.send_copy(s).is_err() {
                 self.publish_errors += 1;
             }
             self.observe(&s);
         }
-        while let Some(t) = self.timings.pop() {
+        while let Some(t) = self.q.timings.pop() {
             self.out.timing.record(&t);
         }
         // A new `himha status` gets the last timing now, not at the next publication.
