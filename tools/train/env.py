@@ -83,6 +83,12 @@ class EnvConfig:
     dock_episode_prob_early: float = 0.15  # until the command curriculum starts (it walks)
     dock_on_s: tuple = (2.0, 5.0)
     dock_off_s: tuple = (2.0, 6.0)
+    dock_start_prob: float = 0.3         # a docking episode that starts with D = 1
+    # a docking episode placed on the flank of a slope tile (levels 1..dock_slope_max_level, any
+    # heading) instead of its curriculum tile: levelling is learnt where it is hard, whatever the
+    # terrain curriculum has reached; its level is left alone at its end
+    dock_slope_prob: float = 0.0
+    dock_slope_max_level: int = 5        # 5 of 9: 0.33 rise per metre, 18 degrees
     stand_prob: float = 0.1
     straight_prob: float = 0.4
     turn_prob: float = 0.1
@@ -164,6 +170,7 @@ class AliengoEnv:
         self.level = np.zeros(E, dtype=np.int64)
         self.col = self.rng.integers(0, len(self.terrain.columns), E)
         self.origin = np.zeros((E, 2))
+        self.on_dock_slope = np.zeros(E, bool)
         self.cmd_dist = np.zeros(E)
         self.dock_time = np.zeros(E)
         self.dock_tilt = np.zeros(E)
@@ -233,13 +240,18 @@ class AliengoEnv:
     def reset_idx(self, ids):
         if len(ids) == 0:
             return
+        ids = np.asarray(ids)
         c = self.cfg
         n = len(ids)
         self._curriculum(ids)
         self.model_idx[ids] = self.rng.integers(0, len(self.models), n)
         for i in ids:
             self.model_list[i] = self.models[self.model_idx[i]]
+        ramp = min(1.0, self.cmd_progress / 0.5)
+        p_dock = c.dock_episode_prob_early + ramp * (c.dock_episode_prob - c.dock_episode_prob_early)
+        self.dock_enabled[ids] = self.rng.random(n) < p_dock
         cx, cy = self.terrain.tile_centre(self.level[ids], self.col[ids])
+        yaw = self.rng.uniform(-np.pi, np.pi, n) if self.spawn_yaw is None else self.spawn_yaw[ids]
         if self.spawn_xy is not None:
             cx, cy = self.spawn_xy[ids, 0].copy(), self.spawn_xy[ids, 1].copy()
         elif c.terrain == "flat":
@@ -248,12 +260,24 @@ class AliengoEnv:
         else:
             cx = cx + self.rng.uniform(-0.8, 0.8, n)
             cy = cy + self.rng.uniform(-0.8, 0.8, n)
+        self.on_dock_slope[ids] = False
+        slope_cols = [i for i, k in enumerate(self.terrain.columns) if k in ("slope", "rough_slope")]
+        if c.dock_slope_prob > 0 and c.terrain == "curriculum" and self.spawn_xy is None and slope_cols:
+            sel = self.dock_enabled[ids] & (self.rng.random(n) < c.dock_slope_prob)
+            k = int(sel.sum())
+            if k:
+                top = min(c.dock_slope_max_level, self.terrain.levels - 1)
+                lv = self.rng.integers(1, top + 1, k)
+                col = self.rng.choice(slope_cols, k)
+                sx, sy = self.terrain.tile_centre(lv, col)
+                sx, sy = self._flank_point(sx, sy, k)
+                cx[sel], cy[sel] = sx, sy
+                self.on_dock_slope[ids[sel]] = True
         self.origin[ids] = np.stack([cx, cy], 1)
         qpos = np.tile(self._key_qpos, (n, 1))
         qpos[:, 0] = cx
         qpos[:, 1] = cy
-        qpos[:, 2] = self.hmap.height_at(cx, cy) + 0.40
-        yaw = self.rng.uniform(-np.pi, np.pi, n) if self.spawn_yaw is None else self.spawn_yaw[ids]
+        qpos[:, 2] = self._ground_under(cx, cy) + 0.40
         qpos[:, 3] = np.cos(yaw / 2)
         qpos[:, 4:6] = 0.0
         qpos[:, 6] = np.sin(yaw / 2)
@@ -286,14 +310,29 @@ class AliengoEnv:
         self.cmd_dist[ids] = 0.0
         self.dock_time[ids] = 0.0
         self.dock_tilt[ids] = 0.0
-        ramp = min(1.0, self.cmd_progress / 0.5)
-        p_dock = c.dock_episode_prob_early + ramp * (c.dock_episode_prob - c.dock_episode_prob_early)
-        self.dock_enabled[ids] = self.rng.random(n) < p_dock
-        self.docking[ids] = (self.dock_enabled[ids] & (self.rng.random(n) < 0.3)).astype(float)
+        self.docking[ids] = (self.dock_enabled[ids] & (self.rng.random(n) < c.dock_start_prob)).astype(float)
         on = self.docking[ids] > 0.5
         self.dock_timer[ids] = np.where(on, self.rng.uniform(*c.dock_on_s, n), self.rng.uniform(*c.dock_off_s, n))
         if not self.external_commands:
             self._resample_commands(np.asarray(ids))
+
+    def _flank_point(self, cx, cy, k):
+        """Points on the sloped flanks of pyramid tiles centred at (cx, cy), away from the centre
+        platform, the tile's border and the ridges where two flanks meet."""
+        lo = T.PLATFORM / 2 + 0.3
+        r = self.rng.uniform(lo, T.TILE / 2 - 0.7, k)
+        t = self.rng.uniform(-1.0, 1.0, k) * (r - 0.5)
+        side = self.rng.integers(0, 4, k)
+        along_x = side < 2
+        sign = np.where(side % 2 == 0, 1.0, -1.0)
+        return (cx + np.where(along_x, sign * r, t), cy + np.where(along_x, t, sign * r))
+
+    def _ground_under(self, x, y):
+        """Highest terrain within the robot's footprint: a spawn on a slope must not put a foot
+        into the ground."""
+        off = np.array([-0.35, 0.0, 0.35])
+        ox, oy = np.meshgrid(off, off)
+        return self.hmap.height_at(np.asarray(x)[:, None] + ox.ravel(), np.asarray(y)[:, None] + oy.ravel()).max(1)
 
     def _curriculum(self, ids):
         """Terrain levels (D-conditioned) at the end of an episode; the very first reset only places."""
@@ -307,6 +346,10 @@ class AliengoEnv:
         tilt = self.dock_tilt[ids] / np.maximum(self.dock_time[ids], 1e-6)
         up &= ~docked | (tilt < 0.0025)
         down = (dist < 0.4 * self.cmd_dist[ids]) & ~up
+        # an episode placed on a docking slope was not on its curriculum tile
+        placed = self.on_dock_slope[ids]
+        up &= ~placed
+        down &= ~placed
         lv = self.level[ids] + up.astype(int) - down.astype(int)
         if self.terrain_unlocked:
             self.max_level = self.terrain.levels - 1
@@ -485,6 +528,11 @@ class AliengoEnv:
             v[ids] = 0.0
         self.episode_log.setdefault("ep_len_s", []).append(float(np.mean(secs)))
         self.episode_log.setdefault("terrain_level", []).append(float(np.mean(self.level)))
+        # |g_xy| (RMS over the time with D = 1) of the episodes that docked on a slope flank
+        sl = ids[self.on_dock_slope[ids] & (self.dock_time[ids] > 1.0)]
+        if len(sl):
+            tilt = np.sqrt(self.dock_tilt[sl] / self.dock_time[sl])
+            self.episode_log.setdefault("dock_slope_gxy", []).extend(tilt.tolist())
 
     def pop_episode_log(self) -> dict:
         out = {k: float(np.mean(v)) for k, v in self.episode_log.items() if v}

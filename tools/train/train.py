@@ -280,6 +280,10 @@ def make_env_config(args, terrain) -> EnvConfig:
     cfg = EnvConfig(num_envs=args.num_envs, num_models=args.num_models, terrain=terrain)
     if args.levels:
         cfg.levels = args.levels
+    cfg.dock_slope_prob = args.dock_slope_prob
+    cfg.dock_start_prob = args.dock_start_prob
+    if args.ha_alpha1 is not None:
+        cfg.rewards.ha_alpha1 = args.ha_alpha1
     return cfg
 
 
@@ -300,6 +304,11 @@ def main(argv=None) -> int:
     ap.add_argument("--std-max", type=float, default=0.35,
                     help="upper bound on the action std (the deterministic policy must walk by itself)")
     ap.add_argument("--entropy-coef", type=float, default=0.005)
+    ap.add_argument("--dock-slope-prob", type=float, default=0.0,
+                    help="share of docking episodes placed on a slope flank (levels 1-5, any heading)")
+    ap.add_argument("--dock-start-prob", type=float, default=0.3,
+                    help="share of docking episodes that start with D = 1")
+    ap.add_argument("--ha-alpha1", type=float, default=None, help="r_HA tilt weight with D = 1")
     ap.add_argument("--resume", type=Path, default=None)
     ap.add_argument("--reset-curriculum", action="store_true",
                     help="with --resume: start the command curriculum over (flat ground, forward first)")

@@ -208,3 +208,32 @@ def test_sim2sim_runs_the_deployment_loop():
 from conftest import REPO_ROOT as _ROOT  # noqa: E402
 
 REPO_ROOT_POLICY = _ROOT / "policies" / "himha_test.onnx"
+
+
+def test_docking_episodes_placed_on_slope_flanks():
+    """With dock_slope_prob 1 every docking episode starts on the sloped flank of a slope tile,
+    clear of the ground, and its end leaves the terrain curriculum's level alone."""
+    cols = ["slope", "stairs_up", "rough_slope"]
+    cfg = EnvConfig(num_envs=32, num_models=1, terrain="curriculum", levels=4, columns=cols,
+                    dock_episode_prob=1.0, dock_episode_prob_early=1.0, dock_slope_prob=1.0,
+                    dock_slope_max_level=3, randomise=False)
+    env = AliengoEnv(cfg, seed=1, nthread=1)
+    assert env.on_dock_slope.all() and env.dock_enabled.all()
+    x, y = env.state[:, 1], env.state[:, 2]
+    h = env.hmap
+    grad = np.hypot(h.height_at(x + 0.05, y) - h.height_at(x - 0.05, y),
+                    h.height_at(x, y + 0.05) - h.height_at(x, y - 0.05)) / 0.1
+    assert (grad > 0.1).all(), grad                     # on a flank, not on the platform
+    col = ((y - h.y0 - T.BORDER) // T.TILE).astype(int)
+    lv = ((x - h.x0 - T.BORDER) // T.TILE).astype(int)
+    assert set(np.array(cols)[col]) <= {"slope", "rough_slope"}
+    assert ((lv >= 1) & (lv <= 3)).all()
+    assert (env.state[:, 3] - env._ground_under(x, y) >= 0.399).all()
+    env.level[:] = 2
+    env.max_level = 3
+    env.reset_idx(np.arange(32))
+    assert (env.level == 2).all()
+    # the robots stand there in the default pose without falling over
+    for _ in range(25):
+        _, _, _, done, _ = env.step(np.zeros((32, 12)))
+    assert (env.ep_len == 25).all(), "a robot placed on a slope fell at once"
