@@ -286,6 +286,65 @@ fn nothing_moves_before_stand_then_stand_up_reaches_the_default_pose() {
     assert_eq!(s.must_status()["mode"], "StandUp");
 }
 
+/// Lines a `himha status --watch` (with `extra` arguments) printed within `secs`.
+fn watch_lines(s: &Service, extra: &[&str], secs: f64) -> Vec<String> {
+    use std::io::BufRead;
+    let mut child = Command::new(BIN)
+        .args(["status", "--watch", "--instance", &s.instance])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = child.stdout.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        std::io::BufReader::new(out)
+            .lines()
+            .map_while(Result::ok)
+            .collect::<Vec<_>>()
+    });
+    std::thread::sleep(Duration::from_secs_f64(secs));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    reader.join().unwrap()
+}
+
+#[test]
+fn status_shows_where_the_loop_time_goes_once_and_watched() {
+    let s = start(Setup::default());
+    s.walk();
+    let p50 = |v: &Value| v["timing"]["policy_ticks"]["wall"]["p50_us"].as_f64();
+    // Published once a second: the first policy ticks show within about a second.
+    s.wait(
+        "the policy ticks' timing in status",
+        Duration::from_secs(5),
+        |s| p50(&s.must_status()).is_some_and(|us| us > 0.0),
+    );
+    assert!(
+        s.ok(&["status"]).contains("time per tick"),
+        "one-shot status has no timing line"
+    );
+    let text = watch_lines(&s, &[], 2.5);
+    let timing = text
+        .iter()
+        .filter(|l| l.starts_with("time per tick"))
+        .count();
+    let states = text.iter().filter(|l| l.starts_with("mode ")).count();
+    assert!(
+        timing >= 1 && states >= 5,
+        "status --watch printed {timing} timing and {states} state lines: {text:?}"
+    );
+    let json = watch_lines(&s, &["--json"], 2.5);
+    let with_timing = json
+        .iter()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| p50(v).is_some_and(|us| us > 0.0))
+        .count();
+    assert!(
+        with_timing >= 1,
+        "no watched JSON state carried the timing: {json:?}"
+    );
+}
+
 #[test]
 fn docking_on_and_off_shows_in_status_and_in_the_policy_input() {
     let s = start(Setup::default());

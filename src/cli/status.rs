@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use serde_json::json;
 
-use himha::control::timing::{TimingSummary, latest_timing};
+use himha::control::timing::{TimingSummary, latest_timing, receive_latest, timing_subscriber};
 use himha::control::{Mode, TripCause, signals};
 use himha::ipc::service::{self as ipcsvc, IpcError};
 use himha::ipc::types::LocoState;
@@ -124,6 +124,9 @@ pub fn status(instance: &str, as_json: bool, watch: bool) -> Result<i32> {
     signals::install();
     let node = ipcsvc::node(instance, &format!("himha_watch_{}", std::process::id()))?;
     let sub = ipcsvc::state_subscriber(&node, instance, 8)?;
+    // The service publishes its timing once a second, from its first second on.
+    let mut timing_sub = None;
+    let mut timing: Option<TimingSummary> = None;
     let mut last_print = Instant::now() - Duration::from_secs(1);
     let mut last_seen = Instant::now();
     while !signals::received() {
@@ -131,12 +134,27 @@ pub fn status(instance: &str, as_json: bool, watch: bool) -> Result<i32> {
         while let Some(s) = sub.receive().map_err(|e| anyhow::anyhow!("{e}"))? {
             latest = Some(*s.payload());
         }
+        if timing_sub.is_none() {
+            timing_sub = timing_subscriber(&node, instance)?;
+        }
+        let new_timing = match &timing_sub {
+            Some(t) => receive_latest(t)?.map(|m| m.summary()),
+            None => None,
+        };
+        if let Some(t) = new_timing {
+            if !as_json {
+                println!("{}", timing_line(&t));
+            }
+            timing = Some(t);
+        }
         if let Some(s) = latest {
             last_seen = Instant::now();
             if last_print.elapsed() >= Duration::from_millis(200) {
                 last_print = Instant::now();
                 if as_json {
-                    println!("{}", serde_json::to_string(&state_json(&s))?);
+                    let mut v = state_json(&s);
+                    v["timing"] = serde_json::to_value(&timing)?;
+                    println!("{}", serde_json::to_string(&v)?);
                 } else {
                     println!("{}", status_line(&s));
                 }

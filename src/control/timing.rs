@@ -9,6 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 
@@ -295,9 +296,14 @@ pub fn timing_publisher(
         .map_err(iox("timing publisher"))
 }
 
-/// The newest timing a running service published; `Ok(None)` if it publishes none (yet).
-pub fn latest_timing(instance: &str, timeout: Duration) -> Result<Option<TimingMsg>, IpcError> {
-    let node = node(instance, &format!("himha_timing_{}", std::process::id()))?;
+/// The subscribing side, for `himha status`.
+pub type TimingSubscriber = Subscriber<ipc::Service, TimingMsg, ()>;
+
+/// A subscriber to the service's timing; `Ok(None)` while no service publishes it (yet).
+pub fn timing_subscriber(
+    node: &Node<ipc::Service>,
+    instance: &str,
+) -> Result<Option<TimingSubscriber>, IpcError> {
     let svc = match node
         .service_builder(&timing_name(instance)?)
         .publish_subscribe::<TimingMsg>()
@@ -307,17 +313,31 @@ pub fn latest_timing(instance: &str, timeout: Duration) -> Result<Option<TimingM
         Err(PublishSubscribeOpenError::DoesNotExist) => return Ok(None),
         Err(e) => return Err(iox("open timing service")(e)),
     };
-    let sub = svc
-        .subscriber_builder()
+    svc.subscriber_builder()
         .buffer_size(2)
         .create()
-        .map_err(iox("timing subscriber"))?;
+        .map(Some)
+        .map_err(iox("timing subscriber"))
+}
+
+/// The newest sample waiting on `sub`, if any.
+pub fn receive_latest(sub: &TimingSubscriber) -> Result<Option<TimingMsg>, IpcError> {
+    let mut latest = None;
+    while let Some(s) = sub.receive().map_err(iox("receive timing"))? {
+        latest = Some(*s.payload());
+    }
+    Ok(latest)
+}
+
+/// The newest timing a running service published; `Ok(None)` if it publishes none (yet).
+pub fn latest_timing(instance: &str, timeout: Duration) -> Result<Option<TimingMsg>, IpcError> {
+    let node = node(instance, &format!("himha_timing_{}", std::process::id()))?;
+    let Some(sub) = timing_subscriber(&node, instance)? else {
+        return Ok(None);
+    };
     let deadline = Instant::now() + timeout;
     loop {
-        let mut latest = None;
-        while let Some(s) = sub.receive().map_err(iox("receive timing"))? {
-            latest = Some(*s.payload());
-        }
+        let latest = receive_latest(&sub)?;
         if latest.is_some() || Instant::now() > deadline {
             return Ok(latest);
         }
