@@ -96,7 +96,8 @@ fn requests<T>(instance: &str, svc: &std::thread::JoinHandle<T>) -> Result<(), S
     say(kind::DOCK_ON, [5.0, 0.0, 0.0, 0.0])
 }
 
-/// A service run of `secs` with the recorder on its own thread; both end by themselves.
+/// A service run with the recorder on its own thread, driven to walk and dock, then run for
+/// `secs` more.
 fn recorded_run(tag: &str, secs: f64) -> (RunSummary, RecordReport, tempfile::TempDir, Config) {
     recorded_run_with(tag, secs, |_| {})
 }
@@ -133,21 +134,28 @@ fn recorded_run_with(
             )
         })
     };
+    // The service runs until told to stop, `secs` after the last request was accepted: a
+    // loaded machine that is slow to stand the robot up cannot end the run before it walks.
+    let svc_stop = Arc::new(AtomicBool::new(false));
     let svc = {
         let cfg = cfg.clone();
         let inst = inst.clone();
+        let stop = Arc::clone(&svc_stop);
         std::thread::spawn(move || {
             run_service(
                 &cfg,
                 ServiceOptions {
                     instance: inst,
-                    duration: Some(Duration::from_secs_f64(secs)),
-                    stop: Arc::new(AtomicBool::new(false)),
+                    duration: None,
+                    stop,
                 },
             )
         })
     };
-    let summary = drive(&inst, svc).join().unwrap().unwrap();
+    let svc = drive(&inst, svc);
+    std::thread::sleep(Duration::from_secs_f64(secs));
+    svc_stop.store(true, Ordering::Relaxed);
+    let summary = svc.join().unwrap().unwrap();
     // Everything the service published is queued for the recorder by now.
     stop.store(true, Ordering::Relaxed);
     let report = rec.join().unwrap().unwrap();
