@@ -2,41 +2,34 @@
 //! stand-up from lying, damping, sit-down, a fall with the random test network, the IMU on a
 //! slope. The plant runs in this process, so the tests read its ground truth directly.
 
-use std::path::PathBuf;
-use std::process::{Child, Command, Output, Stdio};
-use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::{Mutex, MutexGuard};
+use std::process::{Command, Stdio};
+use std::sync::MutexGuard;
 use std::time::{Duration, Instant};
 
 use himha::config::PlantConfig;
 use himha::plant::{GroundTruth, MujocoPlant, PlantHandle, PlantOptions, Scene};
 use serde_json::Value;
 
-const BIN: &str = env!("CARGO_BIN_EXE_himha");
+mod common;
+use common::{BIN, ONE_AT_A_TIME, Running, is_damping, root, unique_instance};
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+/// The service under test and the MuJoCo plant it drives; the service ends first.
+struct Sim {
+    run: Running,
+    plant: PlantHandle,
+    _turn: MutexGuard<'static, ()>,
 }
 
-static N: AtomicU32 = AtomicU32::new(0);
-/// One service at a time: a 500 Hz loop plus a 1 kHz physics on a two-core machine.
-static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
-
-struct Sim {
-    _turn: MutexGuard<'static, ()>,
-    plant: PlantHandle,
-    child: Option<Child>,
-    instance: String,
-    _dir: tempfile::TempDir,
+impl std::ops::Deref for Sim {
+    type Target = Running;
+    fn deref(&self) -> &Running {
+        &self.run
+    }
 }
 
 fn start(scene: &str) -> Sim {
     let turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let instance = format!(
-        "mj-{}-{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    );
+    let instance = unique_instance("mj");
     let cfg = PlantConfig::default();
     let model = root().join("assets/aliengo/aliengo.xml");
     let mj = MujocoPlant::new(&cfg, &model, scene.parse::<Scene>().unwrap()).unwrap();
@@ -49,37 +42,14 @@ fn start(scene: &str) -> Sim {
         },
     )
     .unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let toml = dir.path().join("test.toml");
-    std::fs::write(
-        &toml,
-        format!(
-            "[policy]\nmodel = {:?}\n[safety]\nsilence_timeout_ms = 400\n[link]\nenabled = false\n",
-            root().join("policies/himha_test.onnx")
-        ),
-    )
-    .unwrap();
-    let child = Command::new(BIN)
-        .args(["run", "--config"])
-        .arg(&toml)
-        .args([
-            "--robot",
-            &plant.addr().to_string(),
-            "--bind",
-            "127.0.0.1:0",
-        ])
-        .args(["--instance", &instance])
-        .env("HIMHA_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let config = format!(
+        "[policy]\nmodel = {:?}\n[safety]\nsilence_timeout_ms = 400\n[link]\nenabled = false\n",
+        root().join("policies/himha_test.onnx")
+    );
     let s = Sim {
-        _turn: turn,
+        run: Running::spawn(&config, plant.addr(), instance, &[]),
         plant,
-        child: Some(child),
-        instance,
-        _dir: dir,
+        _turn: turn,
     };
     s.wait(
         "the service to talk to the plant",
@@ -90,42 +60,6 @@ fn start(scene: &str) -> Sim {
 }
 
 impl Sim {
-    /// A CLI command left running (`himha walk` stays in the foreground, renewing).
-    fn cli_running(&self, args: &[&str]) -> std::process::Child {
-        Command::new(BIN)
-            .args(args)
-            .args(["--instance", &self.instance])
-            .stdout(std::process::Stdio::null())
-            .spawn()
-            .unwrap()
-    }
-
-    fn cli(&self, args: &[&str]) -> Output {
-        Command::new(BIN)
-            .args(args)
-            .args(["--instance", &self.instance])
-            .output()
-            .unwrap()
-    }
-
-    fn ok(&self, args: &[&str]) -> String {
-        let out = self.cli(args);
-        let text = String::from_utf8_lossy(&out.stdout).to_string();
-        assert!(out.status.success(), "himha {args:?}: {text}");
-        text
-    }
-
-    fn status(&self) -> Option<Value> {
-        let out = self.cli(&["status", "--json"]);
-        out.status
-            .success()
-            .then(|| serde_json::from_slice(&out.stdout).unwrap())
-    }
-
-    fn must_status(&self) -> Value {
-        self.status().expect("status")
-    }
-
     fn truth(&self) -> GroundTruth {
         self.plant
             .status()
@@ -134,23 +68,12 @@ impl Sim {
     }
 
     fn wait(&self, what: &str, timeout: Duration, mut cond: impl FnMut(&Sim) -> bool) {
-        let start = Instant::now();
-        while !cond(self) {
-            assert!(
-                start.elapsed() < timeout,
-                "timed out waiting for {what}; status {:?}; truth {:?}",
-                self.status(),
-                self.plant.status().truth
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    fn stand(&self) {
-        assert!(self.ok(&["stand"]).contains("stand: mode StandUp"));
-        self.wait("the stand-up ramp", Duration::from_secs(10), |s| {
-            s.must_status()["ramp_done"] == true
-        });
+        self.run.wait_until(
+            what,
+            timeout,
+            || cond(self),
+            || format!("; truth {:?}", self.plant.status().truth),
+        );
     }
 
     /// Ground-truth samples every few ms for `d`.
@@ -163,28 +86,6 @@ impl Sim {
         }
         out
     }
-}
-
-impl Drop for Sim {
-    fn drop(&mut self) {
-        // SIGTERM first, so the service ends in damping and releases its shared memory.
-        if let Some(mut c) = self.child.take() {
-            // SAFETY: plain kill(2) on our own child.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-            let deadline = Instant::now() + Duration::from_secs(3);
-            while c.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-fn is_damping(c: &himha::robot::wire::LowCmd) -> bool {
-    c.motors[..12]
-        .iter()
-        .all(|m| m.kp == 0.0 && m.kd > 0.0 && m.tau_nm == 0.0)
 }
 
 fn max_by(v: &[GroundTruth], f: impl Fn(&GroundTruth) -> f64) -> f64 {

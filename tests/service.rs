@@ -2,11 +2,9 @@
 //! person would: nothing moves before `stand`, stand-up reaches the default pose, docking shows
 //! in status and in D, and every supervisor trip ends in damping frames within its time.
 
-use std::cell::RefCell;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::{Mutex, MutexGuard};
+use std::process::{Command, Stdio};
+use std::sync::MutexGuard;
 use std::time::{Duration, Instant};
 
 use himha::config::{FaultConfig, PlantConfig};
@@ -14,25 +12,29 @@ use himha::plant::{PlantHandle, PlantStatus};
 use himha::robot::wire::{Remote, buttons};
 use serde_json::Value;
 
-const BIN: &str = env!("CARGO_BIN_EXE_himha");
+mod common;
+use common::{BIN, ONE_AT_A_TIME, Running, is_damping, root, unique_instance};
+
 const DEFAULT_POSE: [f64; 3] = [0.0, 0.8, -1.5];
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+/// The service under test and the stub plant it drives; the service ends first.
+struct Service {
+    run: Running,
+    plant: PlantHandle,
+    _turn: MutexGuard<'static, ()>,
 }
 
-static N: AtomicU32 = AtomicU32::new(0);
-/// One service at a time: each runs a 500 Hz loop, and two cores are all a CI machine has.
-static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+impl std::ops::Deref for Service {
+    type Target = Running;
+    fn deref(&self) -> &Running {
+        &self.run
+    }
+}
 
-struct Service {
-    _turn: MutexGuard<'static, ()>,
-    plant: PlantHandle,
-    child: Option<Child>,
-    /// `himha walk` processes running in the background (they renew their command).
-    walkers: RefCell<Vec<Child>>,
-    instance: String,
-    _dir: tempfile::TempDir,
+impl std::ops::DerefMut for Service {
+    fn deref_mut(&mut self) -> &mut Running {
+        &mut self.run
+    }
 }
 
 /// Options of one test's service.
@@ -69,52 +71,27 @@ fn start(setup: Setup) -> Service {
     let turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let plant =
         PlantHandle::spawn(&PlantConfig::default(), "127.0.0.1:0".parse().unwrap()).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = dir.path().join("test.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            // The stub hangs on a test stand: no weight for the stand's feed-forward to carry.
-            "[policy]\nmodel = {:?}\n{}\n[safety]\nsilence_timeout_ms = {}\n{}\n\
-             [link]\nenabled = false\n[modes]\nstand_feedforward = false\n{}{}",
-            setup.model,
-            setup.extra_policy,
-            setup.silence_timeout_ms,
-            setup.extra_safety,
-            setup.extra_modes,
-            setup.extra_toml
-        ),
-    )
-    .unwrap();
-    let instance = format!(
-        "svc-{}-{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
+    let config = format!(
+        // The stub hangs on a test stand: no weight for the stand's feed-forward to carry.
+        "[policy]\nmodel = {:?}\n{}\n[safety]\nsilence_timeout_ms = {}\n{}\n\
+         [link]\nenabled = false\n[modes]\nstand_feedforward = false\n{}{}",
+        setup.model,
+        setup.extra_policy,
+        setup.silence_timeout_ms,
+        setup.extra_safety,
+        setup.extra_modes,
+        setup.extra_toml
     );
-    let child = Command::new(BIN)
-        .arg("run")
-        .arg("--config")
-        .arg(&cfg)
-        .args([
-            "--robot",
-            &plant.addr().to_string(),
-            "--bind",
-            "127.0.0.1:0",
-        ])
-        .args(["--instance", &instance])
-        .args(&setup.extra_args)
-        .env("HIMHA_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let run = Running::spawn(
+        &config,
+        plant.addr(),
+        unique_instance("svc"),
+        &setup.extra_args,
+    );
     let s = Service {
-        _turn: turn,
+        run,
         plant,
-        child: Some(child),
-        walkers: RefCell::new(Vec::new()),
-        instance,
-        _dir: dir,
+        _turn: turn,
     };
     s.wait(
         "the service to talk to the robot",
@@ -125,90 +102,14 @@ fn start(setup: Setup) -> Service {
 }
 
 impl Service {
-    fn cli(&self, args: &[&str]) -> Output {
-        Command::new(BIN)
-            .args(args)
-            .args(["--instance", &self.instance])
-            .output()
-            .unwrap()
-    }
-
-    /// Runs a CLI command that must be accepted; returns its output line.
-    fn ok(&self, args: &[&str]) -> String {
-        let out = self.cli(args);
-        let text = String::from_utf8_lossy(&out.stdout).to_string();
-        assert!(
-            out.status.success(),
-            "himha {args:?} failed: {text}{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        text
-    }
-
-    fn status(&self) -> Option<Value> {
-        let out = self.cli(&["status", "--json"]);
-        out.status
-            .success()
-            .then(|| serde_json::from_slice(&out.stdout).unwrap())
-    }
-
-    fn must_status(&self) -> Value {
-        self.status().expect("status")
-    }
-
     fn wait(&self, what: &str, timeout: Duration, mut cond: impl FnMut(&Service) -> bool) {
-        let start = Instant::now();
-        while !cond(self) {
-            assert!(
-                start.elapsed() < timeout,
-                "timed out waiting for {what}; status: {:?}",
-                self.status()
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    fn stand(&self) {
-        assert!(self.ok(&["stand"]).contains("stand: mode StandUp"));
-        self.wait("stand-up to finish", Duration::from_secs(10), |s| {
-            s.must_status()["ramp_done"] == true
-        });
+        self.run
+            .wait_until(what, timeout, || cond(self), String::new);
     }
 
     fn walk(&self) {
         self.stand();
         self.walk_in_background(&["--vx", "0.2", "--for", "60"]);
-    }
-
-    /// Starts `himha walk ARGS` (it runs for `--for` seconds, renewing its command) and waits
-    /// until the service walks.
-    fn walk_in_background(&self, args: &[&str]) -> u32 {
-        let child = Command::new(BIN)
-            .arg("walk")
-            .args(args)
-            .args(["--instance", &self.instance])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let pid = child.id();
-        self.walkers.borrow_mut().push(child);
-        self.wait("the walk to start", Duration::from_secs(5), |s| {
-            let v = s.must_status();
-            v["mode"] == "Locomotion" || v["mode"] == "Docking"
-        });
-        pid
-    }
-
-    /// The output and exit code of a background walk that has ended.
-    fn walker_output(&self, pid: u32) -> (Option<i32>, String) {
-        let mut walkers = self.walkers.borrow_mut();
-        let k = walkers.iter().position(|c| c.id() == pid).unwrap();
-        let out = walkers.swap_remove(k).wait_with_output().unwrap();
-        (
-            out.status.code(),
-            String::from_utf8_lossy(&out.stdout).into_owned(),
-        )
     }
 
     /// Time until the plant's last command is a damping frame.
@@ -226,32 +127,6 @@ impl Service {
             std::thread::sleep(Duration::from_micros(500));
         }
     }
-}
-
-impl Drop for Service {
-    fn drop(&mut self) {
-        for mut w in self.walkers.borrow_mut().drain(..) {
-            let _ = w.kill();
-            let _ = w.wait();
-        }
-        // SIGTERM first, so the service ends in damping and releases its shared memory.
-        if let Some(mut c) = self.child.take() {
-            // SAFETY: plain kill(2) on our own child.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-            let deadline = Instant::now() + Duration::from_secs(3);
-            while c.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-fn is_damping(c: &himha::robot::wire::LowCmd) -> bool {
-    c.motors[..12]
-        .iter()
-        .all(|m| m.kp == 0.0 && m.kd > 0.0 && m.tau_nm == 0.0 && m.dq_radps == 0.0)
 }
 
 fn at_default_pose(p: &PlantStatus) -> bool {
@@ -284,65 +159,6 @@ fn nothing_moves_before_stand_then_stand_up_reaches_the_default_pose() {
     let p = s.plant.status();
     assert!(at_default_pose(&p), "plant joints {:?}", p.q_rad);
     assert_eq!(s.must_status()["mode"], "StandUp");
-}
-
-/// Lines a `himha status --watch` (with `extra` arguments) printed within `secs`.
-fn watch_lines(s: &Service, extra: &[&str], secs: f64) -> Vec<String> {
-    use std::io::BufRead;
-    let mut child = Command::new(BIN)
-        .args(["status", "--watch", "--instance", &s.instance])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let out = child.stdout.take().unwrap();
-    let reader = std::thread::spawn(move || {
-        std::io::BufReader::new(out)
-            .lines()
-            .map_while(Result::ok)
-            .collect::<Vec<_>>()
-    });
-    std::thread::sleep(Duration::from_secs_f64(secs));
-    child.kill().unwrap();
-    child.wait().unwrap();
-    reader.join().unwrap()
-}
-
-#[test]
-fn status_shows_where_the_loop_time_goes_once_and_watched() {
-    let s = start(Setup::default());
-    s.walk();
-    let p50 = |v: &Value| v["timing"]["policy_ticks"]["wall"]["p50_us"].as_f64();
-    // Published once a second: the first policy ticks show within about a second.
-    s.wait(
-        "the policy ticks' timing in status",
-        Duration::from_secs(5),
-        |s| p50(&s.must_status()).is_some_and(|us| us > 0.0),
-    );
-    assert!(
-        s.ok(&["status"]).contains("time per tick"),
-        "one-shot status has no timing line"
-    );
-    let text = watch_lines(&s, &[], 2.5);
-    let timing = text
-        .iter()
-        .filter(|l| l.starts_with("time per tick"))
-        .count();
-    let states = text.iter().filter(|l| l.starts_with("mode ")).count();
-    assert!(
-        timing >= 1 && states >= 5,
-        "status --watch printed {timing} timing and {states} state lines: {text:?}"
-    );
-    let json = watch_lines(&s, &["--json"], 2.5);
-    let with_timing = json
-        .iter()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-        .filter(|v| p50(v).is_some_and(|us| us > 0.0))
-        .count();
-    assert!(
-        with_timing >= 1,
-        "no watched JSON state carried the timing: {json:?}"
-    );
 }
 
 #[test]
@@ -581,9 +397,7 @@ fn dry_run_sends_only_damping_frames() {
 fn sigterm_ends_in_damping_and_a_clean_exit() {
     let mut s = start(Setup::default());
     s.stand();
-    let child = s.child.take().unwrap();
-    // SAFETY: plain kill(2) on our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let child = s.terminate();
     let out = child.wait_with_output().unwrap();
     assert!(
         out.status.success(),
@@ -827,9 +641,7 @@ fn motor_side_pd_walks_with_targets_and_gains_on_the_wire() {
 fn shutdown_keeps_damping_until_the_legs_rest_then_exits() {
     let mut s = start(Setup::default());
     s.stand();
-    let child = s.child.take().unwrap();
-    // SAFETY: plain kill(2) on our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let child = s.terminate();
     let t0 = Instant::now();
     let mut child = child;
     let mut last_count = s.plant.status().commands;
@@ -895,7 +707,7 @@ fn check_tick_kind(k: &Value, policy: bool) {
 }
 
 #[test]
-fn status_shows_where_each_ticks_time_goes() {
+fn status_shows_where_each_ticks_time_goes_once_and_watched() {
     let s = start(Setup::default());
     s.walk();
     s.wait(
@@ -919,6 +731,49 @@ fn status_shows_where_each_ticks_time_goes() {
         line.contains("time per tick (p50/p99 us): policy ticks wall"),
         "{line}"
     );
+    // Watched: the timing line as it is published, and the timing in every JSON state.
+    let text = watch_lines(&s, &[], 2.5);
+    let timing = text
+        .iter()
+        .filter(|l| l.starts_with("time per tick"))
+        .count();
+    let states = text.iter().filter(|l| l.starts_with("mode ")).count();
+    assert!(
+        timing >= 1 && states >= 5,
+        "status --watch printed {timing} timing and {states} state lines: {text:?}"
+    );
+    let json = watch_lines(&s, &["--json"], 2.5);
+    let with_timing = json
+        .iter()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| v["timing"]["policy_ticks"]["ticks"].as_u64() > Some(0))
+        .count();
+    assert!(
+        with_timing >= 1,
+        "no watched JSON state carried the timing: {json:?}"
+    );
+}
+
+/// Lines a `himha status --watch` (with `extra` arguments) printed within `secs`.
+fn watch_lines(s: &Service, extra: &[&str], secs: f64) -> Vec<String> {
+    use std::io::BufRead;
+    let mut child = Command::new(BIN)
+        .args(["status", "--watch", "--instance", &s.instance])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = child.stdout.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        std::io::BufReader::new(out)
+            .lines()
+            .map_while(Result::ok)
+            .collect::<Vec<_>>()
+    });
+    std::thread::sleep(Duration::from_secs_f64(secs));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    reader.join().unwrap()
 }
 
 #[test]
@@ -997,9 +852,7 @@ fn the_cpu_idle_latency_limit_is_held_while_the_service_runs() {
     if writable {
         assert_eq!(held_us(), Some(0), "held at 0 while the service runs");
     }
-    let child = s.child.take().unwrap();
-    // SAFETY: plain kill(2) on our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let child = s.terminate();
     let out = child.wait_with_output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     if writable {
