@@ -24,7 +24,7 @@ from . import model as M
 from . import obs as O
 
 
-def run(onnx_path, secs=20.0, vx=0.5, wz=0.0, dock_at=None, dock_vx=0.3, seed=0):
+def run(onnx_path, secs=20.0, vx=0.5, wz=0.0, dock_at=None, dock_vx=0.3, seed=0, pd="host"):
     import onnxruntime as ort
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
@@ -51,6 +51,7 @@ def run(onnx_path, secs=20.0, vx=0.5, wz=0.0, dock_at=None, dock_vx=0.3, seed=0)
     last_action = np.zeros((1, 12))
     target = M.DEFAULT_POSE_SDK.copy()
     pending = None
+    stale_q, stale_dq = d.qpos[7:].copy(), d.qvel[6:].copy()
     rec = {"t": [], "vx": [], "vy": [], "wz": [], "est": [], "grav": [], "D": [], "contact": [], "z": []}
     n = int(secs / dt)
     fell = False
@@ -84,9 +85,16 @@ def run(onnx_path, secs=20.0, vx=0.5, wz=0.0, dock_at=None, dock_vx=0.3, seed=0)
                 rec["D"].append(1.0 if dock else 0.0)
                 rec["contact"].append(d.sensordata[lay.sl("FR_touch", 4)] > 1.0)
                 rec["z"].append(d.qpos[2])
-            tau = np.clip(40.0 * (target - d.qpos[7:]) - 2.0 * d.qvel[6:], -lim, lim)
-            d.ctrl[:] = tau
+            if pd == "host":
+                tau = np.clip(40.0 * (target - d.qpos[7:]) - 2.0 * d.qvel[6:], -lim, lim)
+            elif pd == "host-stale":   # the joint state one host tick old
+                tau = np.clip(40.0 * (target - stale_q) - 2.0 * stale_dq, -lim, lim)
+                stale_q, stale_dq = d.qpos[7:].copy(), d.qvel[6:].copy()
+            if pd != "motor":
+                d.ctrl[:] = tau
             tick += 1
+        if pd == "motor":              # the drives' own PD on every physics step
+            d.ctrl[:] = np.clip(40.0 * (target - d.qpos[7:]) - 2.0 * d.qvel[6:], -lim, lim)
         mujoco.mj_step(m, d)
         if d.qpos[2] < 0.15 or O.projected_gravity(d.qpos[3:7])[2] > -0.5:
             fell = True
@@ -113,11 +121,14 @@ def main(argv=None) -> int:
     ap.add_argument("--secs", type=float, default=20.0)
     ap.add_argument("--vx", type=float, default=0.5)
     ap.add_argument("--wz", type=float, default=0.0)
+    ap.add_argument("--pd", choices=["host", "host-stale", "motor"], default="host",
+                    help="host PD every 2 ms on the fresh joint state, on a state one tick old, or "
+                         "the drives' PD every physics step")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     res = {}
     for name, (vx, wz) in {"forward": (args.vx, 0.0), "yaw": (0.0, 0.5), "forward_yaw": (args.vx, 0.5)}.items():
-        r = run(args.onnx, args.secs, vx, wz)
+        r = run(args.onnx, args.secs, vx, wz, pd=args.pd)
         res[name] = summary(r, vx, wz)
         print(name, json.dumps(res[name]), flush=True)
     if args.out:
