@@ -511,7 +511,9 @@ class AliengoEnv:
         spread = np.sum((self.contact_ema - self.contact_ema.mean(1, keepdims=True)) ** 2, 1)
         t["contact_balance"] = w.contact_balance * spread * moving
         t["hip_pos"] = w.hip_pos * np.sum(qj[:, [0, 3, 6, 9]] ** 2, 1)
-        t["stand_still"] = w.stand_still * np.sum(np.abs(qj - M.DEFAULT_POSE_SDK), 1) * ~moving
+        # standing still in the default pose; not while docking, where holding the torso level
+        # on an incline is what the legs' deviation is for
+        t["stand_still"] = w.stand_still * np.sum(np.abs(qj - M.DEFAULT_POSE_SDK), 1) * ~moving * (d < 0.5)
         t = {k: v * dt for k, v in t.items()}
         self._lin_err = lin_err
         return sum(t.values()), t

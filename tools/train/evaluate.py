@@ -1,7 +1,7 @@
 """Evaluate a checkpoint in the training environment (faster than real time, deterministic actions).
 
     python3 -m tools.train.evaluate walk   CKPT --out DIR   # flat tracking, yaw, gait, estimator
-    python3 -m tools.train.evaluate slope  CKPT --out DIR   # D = 0 / D = 1 on a 15 degree slope
+    python3 -m tools.train.evaluate slope  CKPT --out DIR [--slope-deg 5 10 15]   # D = 0 / D = 1 uphill
     python3 -m tools.train.evaluate fig5   CKPT --out DIR   # the paper's Fig. 5 protocol
     python3 -m tools.train.evaluate table1 CKPT --out DIR [--runs 32]   # the Table I tracks
     python3 -m tools.train.evaluate all    CKPT --out DIR
@@ -141,10 +141,8 @@ def eval_walk(net, out: Path, n=8, secs=20.0):
 
 
 def eval_slope(net, out: Path, n=8, deg=15.0):
-    """Walk up a slope; D = 1 from 6 s to 12 s at the docking speed limit (0.3 m/s)."""
-    hmap = T.fig5_terrain("slope") if deg == 15.0 else None
-    if hmap is None:
-        raise ValueError("only 15 degrees")
+    """Walk up a slope of `deg` degrees; D = 1 from 6 s to 12 s at the docking speed limit (0.3 m/s)."""
+    hmap = T.fig5_terrain("slope", deg)
     env = eval_env(n, hmap, spawn_xy=(0.8, 0.0))   # the slope starts at x = 1.5 m
     t_on, t_off = int(6 / 0.02), int(12 / 0.02)
 
@@ -166,8 +164,9 @@ def eval_slope(net, out: Path, n=8, deg=15.0):
            "D1_frac_steps_gx_gy_below_0.05": float(((np.abs(g[dock_w][..., 0]) < 0.05) & (np.abs(g[dock_w][..., 1]) < 0.05)).mean()),
            "D1_mean_vx": float(tr["vel_b"][dock_w][..., 0].mean())}
     print("slope", json.dumps(res), flush=True)
-    np.savez_compressed(out / "slope_trace.npz", grav=g.astype(np.float32), x=tr["xy"][..., 0].astype(np.float32))
-    (out / "slope.json").write_text(json.dumps(res, indent=1))
+    tag = "" if deg == 15.0 else f"_{deg:g}"
+    np.savez_compressed(out / f"slope{tag}_trace.npz", grav=g.astype(np.float32), x=tr["xy"][..., 0].astype(np.float32))
+    (out / f"slope{tag}.json").write_text(json.dumps(res, indent=1))
     return res
 
 
@@ -263,6 +262,8 @@ def main(argv=None) -> int:
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--runs", type=int, default=32, help="Table I runs per track")
+    ap.add_argument("--slope-deg", type=float, nargs="+", default=[15.0],
+                    help="inclines of the slope protocol, degrees")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -271,7 +272,8 @@ def main(argv=None) -> int:
     if args.what in ("walk", "all"):
         eval_walk(net, args.out)
     if args.what in ("slope", "all"):
-        eval_slope(net, args.out)
+        for deg in args.slope_deg:
+            eval_slope(net, args.out, deg=deg)
     if args.what in ("fig5", "all"):
         eval_fig5(net, args.out)
     if args.what in ("table1", "all"):

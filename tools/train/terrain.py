@@ -196,8 +196,9 @@ def track(kind: str, levels: int = 10, level_len: float = 8.0, width: float = 4.
     return HeightMap(h, x0=-lead_in, y0=-width / 2.0, res=RES), 0.0
 
 
-def fig5_terrain(kind: str) -> HeightMap:
-    """Flat ground, then from x = 1.5 m: 'stairs' (0.12 m up-steps), 'slope' (15 degrees) or 'flat'."""
+def fig5_terrain(kind: str, slope_deg: float = 15.0) -> HeightMap:
+    """Flat ground, then from x = 1.5 m: 'stairs' (0.12 m up-steps), 'slope' (15 degrees unless
+    slope_deg says otherwise) or 'flat'."""
     nx = int(round(14.0 / RES)) + 1
     ny = int(round(4.0 / RES)) + 1
     x = np.arange(nx) * RES - 2.0
@@ -205,7 +206,7 @@ def fig5_terrain(kind: str) -> HeightMap:
     if kind == "stairs":
         h1 = np.where(x >= 1.5, (np.floor(local / STEP_WIDTH) + 1) * 0.12, 0.0)
     elif kind == "slope":
-        h1 = local * np.tan(np.radians(15.0))
+        h1 = local * np.tan(np.radians(slope_deg))
     elif kind == "flat":
         h1 = np.zeros(nx)
     else:

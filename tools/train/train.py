@@ -281,6 +281,7 @@ def make_env_config(args, terrain) -> EnvConfig:
     if args.levels:
         cfg.levels = args.levels
     cfg.dock_slope_prob = args.dock_slope_prob
+    cfg.dock_episode_prob = args.dock_episode_prob
     cfg.dock_start_prob = args.dock_start_prob
     if args.ha_alpha1 is not None:
         cfg.rewards.ha_alpha1 = args.ha_alpha1
@@ -304,8 +305,11 @@ def main(argv=None) -> int:
     ap.add_argument("--std-max", type=float, default=0.35,
                     help="upper bound on the action std (the deterministic policy must walk by itself)")
     ap.add_argument("--entropy-coef", type=float, default=0.005)
+    ap.add_argument("--desired-kl", type=float, default=0.01, help="the adaptive learning rate's KL target")
     ap.add_argument("--dock-slope-prob", type=float, default=0.0,
                     help="share of docking episodes placed on a slope flank (levels 1-5, any heading)")
+    ap.add_argument("--dock-episode-prob", type=float, default=0.6,
+                    help="share of episodes with docking requests (once the command curriculum is half-way)")
     ap.add_argument("--dock-start-prob", type=float, default=0.3,
                     help="share of docking episodes that start with D = 1")
     ap.add_argument("--ha-alpha1", type=float, default=None, help="r_HA tilt weight with D = 1")
@@ -333,7 +337,7 @@ def main(argv=None) -> int:
     env_cfg = make_env_config(args, start)
     ppo = PPOConfig(steps_per_env=args.steps_per_env, actor_hidden=tuple(args.actor_hidden),
                     critic_hidden=tuple(args.critic_hidden), save_every=args.save_every,
-                    std_max=args.std_max, entropy_coef=args.entropy_coef)
+                    std_max=args.std_max, entropy_coef=args.entropy_coef, desired_kl=args.desired_kl)
     env = AliengoEnv(env_cfg, seed=args.seed, nthread=args.threads)
     switch = None
     if terrain == "auto":
