@@ -282,6 +282,7 @@ def make_env_config(args, terrain) -> EnvConfig:
         cfg.levels = args.levels
     cfg.dock_slope_prob = args.dock_slope_prob
     cfg.dock_episode_prob = args.dock_episode_prob
+    cfg.dock_slope_max_level = args.dock_slope_max_level
     cfg.dock_start_prob = args.dock_start_prob
     if args.ha_alpha1 is not None:
         cfg.rewards.ha_alpha1 = args.ha_alpha1
@@ -307,9 +308,11 @@ def main(argv=None) -> int:
     ap.add_argument("--entropy-coef", type=float, default=0.005)
     ap.add_argument("--desired-kl", type=float, default=0.01, help="the adaptive learning rate's KL target")
     ap.add_argument("--dock-slope-prob", type=float, default=0.0,
-                    help="share of docking episodes placed on a slope flank (levels 1-5, any heading)")
+                    help="share of docking episodes placed on a slope flank (any heading)")
     ap.add_argument("--dock-episode-prob", type=float, default=0.6,
                     help="share of episodes with docking requests (once the command curriculum is half-way)")
+    ap.add_argument("--dock-slope-max-level", type=int, default=5,
+                    help="steepest slope level for the docking episodes (0.6 / 9 rise per metre a level)")
     ap.add_argument("--dock-start-prob", type=float, default=0.3,
                     help="share of docking episodes that start with D = 1")
     ap.add_argument("--ha-alpha1", type=float, default=None, help="r_HA tilt weight with D = 1")
