@@ -9,7 +9,9 @@ from its MCAP recording: the plant's ground truth (/himha/truth), the service's 
 (/himha/state) and the policy's velocity estimate (/himha/policy). Writes DIR/sim_eval.json and
 keeps each run's recording and summary under DIR/<scenario>/.
 
-- flat_forward: 20 s at vx = 0.5 m/s on flat ground; mean forward speed (world x), falls.
+- flat_forward: 20 s at vx = 0.5 m/s on flat ground; mean forward speed (world x), falls; then,
+  with the command lapsed to zero, how fast the robot still moves (the run's last 9.5 s of
+  Locomotion).
 - flat_yaw: 10 s at wz = 0.5 rad/s; mean yaw rate.
 - slope_dock: walking up a 15 degree slope (`--slope DEG`) at 0.3 m/s; D = 1 for 4 s; trunk pitch with D = 0
   against the slope, |g_x| and |g_y| from 1 s after D = 1 to its end.
@@ -32,6 +34,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 REPO = Path(__file__).resolve().parents[1]
+MODE_LOCOMOTION = 2  # LocoState.mode (src/control/controller.rs Mode::Locomotion)
 
 
 def gravity_xy(quat_wxyz):
@@ -151,11 +154,25 @@ def flat_walk(args, out, duration_s, *walk):
     return w, code, t_end - t_walk, summary
 
 
+def zero_command_drift(directory: Path, secs: float = 9.5):
+    """Speed (m/s) and yaw rate (rad/s) over the last `secs` in Locomotion, after the walk's
+    command has lapsed to zero: how far a robot told nothing keeps moving."""
+    truth, states, _ = read_recording(directory)
+    t_end = max(t for t, mode, _ in states if mode == MODE_LOCOMOTION)
+    w = window(truth, t_end - secs - 0.5, t_end - 0.5)
+    dt = w[-1]["sim_time_s"] - w[0]["sim_time_s"]
+    p0, p1 = np.array(w[0]["pos_m"][:2]), np.array(w[-1]["pos_m"][:2])
+    yaw = np.unwrap([v["rpy_rad"][2] for v in w])
+    return float(np.linalg.norm(p1 - p0) / dt), float((yaw[-1] - yaw[0]) / dt)
+
+
 def flat_forward(args, out):
     w, code, walk_s, summary = flat_walk(args, out, 40.0, "--vx", "0.5", "--for", "20")
     vx = (w[-1]["pos_m"][0] - w[0]["pos_m"][0]) / (w[-1]["sim_time_s"] - w[0]["sim_time_s"])
+    drift, drift_yaw = zero_command_drift(out / "recordings")
     return {"command_mps": 0.5, "walk_s": round(walk_s, 2), "walk_exit": code,
             "mean_forward_speed_mps": vx,
+            "zero_command_drift_mps": drift, "zero_command_yaw_radps": drift_yaw,
             "mean_vel_body_x_mps": float(np.mean([v["vel_body_mps"][0] for v in w])),
             "mean_height_m": float(np.mean([v["height_m"] for v in w])),
             "max_tilt_deg": math.degrees(max(v["tilt_rad"] for v in w)), **falls(summary)}
