@@ -11,11 +11,10 @@ use std::time::{Duration, Instant};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 
 use crate::control::rt::{monotonic_ns, sleep_until, thread_cpu_ns};
 use crate::control::stats::{Histogram, Percentiles};
-use crate::ipc::service::{IpcError, node};
+use crate::ipc::service::{IpcError, iox, latest_subscriber, node, service_name};
 
 /// The phases of a tick, in order; they add up to the tick's wall time.
 pub const PHASES: [&str; 5] = [
@@ -265,24 +264,13 @@ impl TimingMsg {
 
 pub type TimingPublisher = Publisher<ipc::Service, TimingMsg, ()>;
 
-fn timing_name(instance: &str) -> Result<ServiceName, IpcError> {
-    ServiceName::new(&format!("himha/{instance}/timing")).map_err(iox("service name"))
-}
-
-fn iox<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> IpcError {
-    move |e| IpcError::Iceoryx {
-        what,
-        message: e.to_string(),
-    }
-}
-
 /// The service's timing publisher: a late subscriber gets the newest sample; it never waits.
 pub fn timing_publisher(
     node: &Node<ipc::Service>,
     instance: &str,
 ) -> Result<TimingPublisher, IpcError> {
     let svc = node
-        .service_builder(&timing_name(instance)?)
+        .service_builder(&service_name(instance, "timing")?)
         .publish_subscribe::<TimingMsg>()
         .history_size(1)
         .subscriber_max_buffer_size(2)
@@ -304,20 +292,12 @@ pub fn timing_subscriber(
     node: &Node<ipc::Service>,
     instance: &str,
 ) -> Result<Option<TimingSubscriber>, IpcError> {
-    let svc = match node
-        .service_builder(&timing_name(instance)?)
-        .publish_subscribe::<TimingMsg>()
-        .open()
-    {
-        Ok(svc) => svc,
-        Err(PublishSubscribeOpenError::DoesNotExist) => return Ok(None),
-        Err(e) => return Err(iox("open timing service")(e)),
-    };
-    svc.subscriber_builder()
-        .buffer_size(2)
-        .create()
-        .map(Some)
-        .map_err(iox("timing subscriber"))
+    latest_subscriber(
+        node,
+        &service_name(instance, "timing")?,
+        2,
+        ["open timing service", "timing subscriber"],
+    )
 }
 
 /// The newest sample waiting on `sub`, if any.

@@ -76,7 +76,7 @@ pub enum IpcError {
     Iceoryx { what: &'static str, message: String },
 }
 
-fn iox<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> IpcError {
+pub(crate) fn iox<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> IpcError {
     move |e| IpcError::Iceoryx {
         what,
         message: e.to_string(),
@@ -106,15 +106,8 @@ pub fn node(instance: &str, name: &str) -> Result<Node<ipc::Service>, IpcError> 
         .map_err(iox("create node"))
 }
 
-fn state_name(instance: &str) -> Result<ServiceName, IpcError> {
-    ServiceName::new(&format!("himha/{instance}/state")).map_err(iox("service name"))
-}
-
-fn command_name(instance: &str) -> Result<ServiceName, IpcError> {
-    ServiceName::new(&format!("himha/{instance}/command")).map_err(iox("service name"))
-}
-
-fn service_name(instance: &str, what: &str) -> Result<ServiceName, IpcError> {
+/// `himha/<instance>/<what>`: every service of an instance is named this way.
+pub(crate) fn service_name(instance: &str, what: &str) -> Result<ServiceName, IpcError> {
     ServiceName::new(&format!("himha/{instance}/{what}")).map_err(iox("service name"))
 }
 
@@ -209,7 +202,7 @@ fn latest_publisher<T: std::fmt::Debug + ZeroCopySend + 'static>(
 
 /// A subscriber to `T` on `name` keeping `buffer` samples (oldest dropped); `Ok(None)` while
 /// nobody has created the service.
-fn latest_subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(
+pub(crate) fn latest_subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &ServiceName,
     buffer: usize,
@@ -234,7 +227,7 @@ pub fn state_publisher(
 ) -> Result<StatePublisher, IpcError> {
     latest_publisher(
         node,
-        &state_name(instance)?,
+        &service_name(instance, "state")?,
         ["state service", "state publisher"],
     )
 }
@@ -274,15 +267,11 @@ pub fn state_subscriber(
 ) -> Result<StateSubscriber, IpcError> {
     latest_subscriber(
         node,
-        &state_name(instance)?,
+        &service_name(instance, "state")?,
         buffer,
         ["open state service", "state subscriber"],
     )?
     .ok_or_else(|| IpcError::NoService(instance.to_owned()))
-}
-
-fn truth_name(instance: &str) -> Result<ServiceName, IpcError> {
-    ServiceName::new(&format!("himha/{instance}/truth")).map_err(iox("service name"))
 }
 
 /// The plant's ground truth, published from the plant thread; it never waits for a reader.
@@ -292,7 +281,7 @@ pub fn truth_publisher(
 ) -> Result<TruthPublisher, IpcError> {
     latest_publisher(
         node,
-        &truth_name(instance)?,
+        &service_name(instance, "truth")?,
         ["truth service", "truth publisher"],
     )
 }
@@ -305,7 +294,7 @@ pub fn truth_subscriber(
 ) -> Result<Option<TruthSubscriber>, IpcError> {
     latest_subscriber(
         node,
-        &truth_name(instance)?,
+        &service_name(instance, "truth")?,
         buffer,
         ["open truth service", "truth subscriber"],
     )
@@ -317,7 +306,7 @@ pub fn command_server(
     instance: &str,
 ) -> Result<CommandServer, IpcError> {
     let svc = node
-        .service_builder(&command_name(instance)?)
+        .service_builder(&service_name(instance, "command")?)
         .request_response::<CommandMsg, ReplyMsg>()
         .max_clients(MAX_CLIENTS)
         .max_servers(1)
@@ -334,7 +323,7 @@ pub fn command_client(
     instance: &str,
 ) -> Result<CommandClient, IpcError> {
     let svc = match node
-        .service_builder(&command_name(instance)?)
+        .service_builder(&service_name(instance, "command")?)
         .request_response::<CommandMsg, ReplyMsg>()
         .open()
     {
