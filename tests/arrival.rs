@@ -15,7 +15,7 @@ use himha::control::{Controller, Mode, Request};
 use himha::ipc::ring;
 use himha::ipc::service as ipcsvc;
 use himha::ipc::types::{LocoState, StateArrival};
-use himha::ipc::wake::Wake;
+use himha::ipc::wake::{self, Wake};
 use himha::link::cdr::Imu;
 use himha::link::utc_now_ns;
 use himha::link::zconf;
@@ -23,6 +23,11 @@ use himha::policy::OnnxPolicy;
 use himha::robot::udp::RobotLink;
 use himha::robot::wire::{LOWCMD_LEN, LOWSTATE_LEN, LowState};
 use zenoh::Wait;
+
+/// Whether a datagram is ready on the link's socket within `timeout`.
+fn readable(link: &RobotLink, timeout: Duration) -> bool {
+    wake::wait_readable(&[link.fd()], timeout).unwrap()[0]
+}
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -186,11 +191,11 @@ fn reading_the_answer_between_ticks_changes_no_command() {
         at_tick.tick_and_answer();
         if reply.is_some() {
             assert!(
-                at_tick.rt.link.wait_readable(5_000_000_000),
+                readable(&at_tick.rt.link, Duration::from_secs(5)),
                 "tick {k}: answer in the socket"
             );
         } else {
-            assert!(!at_tick.rt.link.wait_readable(30_000_000));
+            assert!(!readable(&at_tick.rt.link, Duration::from_millis(30)));
         }
     }
     assert!(

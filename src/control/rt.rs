@@ -7,13 +7,14 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
 
 use crate::control::controller::{BadFrame, Controller, Reply, Request, TickInput};
 use crate::control::signals;
 use crate::control::timing::{CONTROL, POLICY, RECEIVE, SEND, SNAPSHOT, TickTiming};
 use crate::ipc::ring::{Consumer, Producer};
 use crate::ipc::types::{LocoState, StateArrival};
-use crate::ipc::wake::Wake;
+use crate::ipc::wake::{self, Wake};
 use crate::policy::PolicyEngine;
 use crate::robot::udp::{Implausible, RobotLink};
 use crate::robot::wire::LOWCMD_LEN;
@@ -200,7 +201,12 @@ impl<E: PolicyEngine> RtLoop<E> {
     pub fn await_state(&mut self, st: &mut LoopState, until_ns: u64) {
         loop {
             let now = monotonic_ns();
-            if now >= until_ns || !self.link.wait_readable(until_ns - now) {
+            if now >= until_ns {
+                return;
+            }
+            // A failed wait (EINTR included) reads as "nothing came": the deadline still holds.
+            let wait = Duration::from_nanos(until_ns - now);
+            if !wake::wait_readable(&[self.link.fd()], wait).is_ok_and(|r| r[0]) {
                 return;
             }
             if self.link.drain() > 0 {

@@ -243,19 +243,9 @@ impl RobotLink {
         Ok((n as usize, stamp))
     }
 
-    /// Waits until a datagram is ready to read, for `timeout_ns` at most. Allocation-free.
-    pub fn wait_readable(&self, timeout_ns: u64) -> bool {
-        let mut p = libc::pollfd {
-            fd: self.socket.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        };
-        let ts = libc::timespec {
-            tv_sec: (timeout_ns / 1_000_000_000) as libc::time_t,
-            tv_nsec: (timeout_ns % 1_000_000_000) as libc::c_long,
-        };
-        // SAFETY: one valid pollfd and timespec; no signal mask. EINTR reads as "not ready".
-        unsafe { libc::ppoll(&raw mut p, 1, &ts, std::ptr::null()) > 0 }
+    /// The socket's descriptor, to wait on until a datagram is ready to read.
+    pub fn fd(&self) -> std::os::fd::RawFd {
+        self.socket.as_raw_fd()
     }
 
     /// Kernel receive time of [`RobotLink::latest`], ns since the Unix epoch (0: no state yet).
