@@ -118,6 +118,8 @@ class AliengoEnv:
         else:
             self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed)
         self.hmap = self.terrain.hmap
+        # where a docking episode may be placed on a slope flank
+        self.slope_cols = [i for i, k in enumerate(self.terrain.columns) if k in ("slope", "rough_slope")]
         self.models, self.minfo = M.build_models(
             None if cfg.terrain == "flat" else self.hmap, cfg.num_models, self.rng, M.Randomisation() if cfg.randomise else None)
         m0 = self.models[0]
@@ -261,7 +263,7 @@ class AliengoEnv:
             cx = cx + self.rng.uniform(-0.8, 0.8, n)
             cy = cy + self.rng.uniform(-0.8, 0.8, n)
         self.on_dock_slope[ids] = False
-        slope_cols = [i for i, k in enumerate(self.terrain.columns) if k in ("slope", "rough_slope")]
+        slope_cols = self.slope_cols
         if c.dock_slope_prob > 0 and c.terrain == "curriculum" and self.spawn_xy is None and slope_cols:
             sel = self.dock_enabled[ids] & (self.rng.random(n) < c.dock_slope_prob)
             k = int(sel.sum())
