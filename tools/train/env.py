@@ -39,6 +39,12 @@ class RewardWeights:
     stance_limit: float = -2.0      # per foot while moving, seconds in contact beyond 0.6 s (dragging)
     hip_pos: float = -1.0
     stand_still: float = -0.2
+    # a zero command, either D: |v_xy| of the base (linear: its pull does not fade near zero, where
+    # the exponential tracking reward is flat and a trot in place drifts off)
+    stand_vel: float = 0.0
+    # D = 0 orientation prior against the terrain plane under the robot, not against gravity: a
+    # walking robot's trunk follows the slope and only D = 1 asks for a level one
+    follow_terrain: float = 0.0
     # r_HA = alpha(D) max(gx^2 + gy^2 - delta, 0) + beta(D) (wx^2 + wy^2), entered with a minus
     ha_alpha0: float = 0.2
     ha_alpha1: float = 10.0
@@ -141,6 +147,9 @@ class AliengoEnv:
         hy = np.linspace(*cfg.height_y[:2], cfg.height_y[2])
         gx, gy = np.meshgrid(hx, hy, indexing="ij")
         self.hpts = np.stack([gx.ravel(), gy.ravel()], 1)
+        # least-squares plane z = a + b x + c y through the height samples (heading frame)
+        design = np.concatenate([np.ones((len(self.hpts), 1)), self.hpts], 1)
+        self.plane_fit = np.linalg.pinv(design)
         self.num_obs = O.OBS_DIM * O.HISTORY_LEN
         self.num_critic_obs = O.OBS_DIM + 3 + 3 + len(self.hpts) + 2
         # buffers
@@ -472,6 +481,9 @@ class AliengoEnv:
         beta = np.where(d > 0.5, w.ha_beta1, w.ha_beta0)
         t["r_ha"] = -(alpha * np.maximum(g[:, 0] ** 2 + g[:, 1] ** 2 - w.ha_delta, 0.0)
                       + beta * (q["omega_b"][:, 0] ** 2 + q["omega_b"][:, 1] ** 2))
+        if w.follow_terrain:
+            g_ref = self.terrain_gravity(q)
+            t["follow_terrain"] = w.follow_terrain * np.sum((g[:, :2] - g_ref) ** 2, 1) * (d < 0.5)
         t["dof_acc"] = w.dof_acc * np.sum(((q["dq"] - self.dq_prev) / dt) ** 2, 1)
         kp = self.kp[self.model_idx]
         kd = self.kd[self.model_idx]
@@ -516,9 +528,27 @@ class AliengoEnv:
         # standing still in the default pose; not while docking, where holding the torso level
         # on an incline is what the legs' deviation is for
         t["stand_still"] = w.stand_still * np.sum(np.abs(qj - M.DEFAULT_POSE_SDK), 1) * ~moving * (d < 0.5)
+        t["stand_vel"] = w.stand_vel * np.linalg.norm(q["vel_b"][:, :2], axis=1) * ~moving
         t = {k: v * dt for k, v in t.items()}
         self._lin_err = lin_err
         return sum(t.values()), t
+
+    def terrain_gravity(self, q):
+        """(g_x, g_y) a trunk parallel to the terrain plane under it would measure (E, 2).
+
+        The plane is fitted to the height samples around the base in its heading frame; rising
+        ground ahead (slope b) gives g_x = -b / sqrt(1 + b^2), like a nose-up trunk."""
+        px, py = self._heading_points(q)
+        coef = self.hmap.height_at(px, py) @ self.plane_fit.T
+        slope = coef[:, 1:3]
+        return -slope / np.sqrt(1.0 + slope ** 2)
+
+    def _heading_points(self, q):
+        yaw = 2 * np.arctan2(q["quat"][:, 3], q["quat"][:, 0])
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        px = q["qpos"][:, None, 0] + cy[:, None] * self.hpts[None, :, 0] - sy[:, None] * self.hpts[None, :, 1]
+        py = q["qpos"][:, None, 1] + sy[:, None] * self.hpts[None, :, 0] + cy[:, None] * self.hpts[None, :, 1]
+        return px, py
 
     def _terminations(self, q):
         timeout = self.ep_len >= self.max_ep
@@ -553,10 +583,7 @@ class AliengoEnv:
         self.history = O.push_history(self.history, obs)
         clean = O.one_step(self.commands, q["omega_b"], q["quat"], q["q"], q["dq"], self.actions,
                            self.docking)
-        yaw = 2 * np.arctan2(q["quat"][:, 3], q["quat"][:, 0])
-        cy, sy = np.cos(yaw), np.sin(yaw)
-        px = q["qpos"][:, None, 0] + cy[:, None] * self.hpts[None, :, 0] - sy[:, None] * self.hpts[None, :, 1]
-        py = q["qpos"][:, None, 1] + sy[:, None] * self.hpts[None, :, 0] + cy[:, None] * self.hpts[None, :, 1]
+        px, py = self._heading_points(q)
         hs = np.clip(q["qpos"][:, 2:3] - 0.5 - self.hmap.height_at(px, py), -1, 1) * 5.0
         mi = self.model_idx
         self.critic_obs = np.concatenate([

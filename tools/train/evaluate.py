@@ -136,6 +136,18 @@ def eval_walk(net, out: Path, n=8, secs=20.0):
             "mean_abs_gx_gy": [float(np.abs(tr["grav"][w][..., 0]).mean()), float(np.abs(tr["grav"][w][..., 1]).mean())],
         }
         print(name, json.dumps(res[name]), flush=True)
+    # a walk's command lapses: 0.5 m/s for 5 s, then a zero command (what `himha sim` does between
+    # phases); how fast the base still moves from 3 s after the stop
+    for d in (0.0, 1.0):
+        env = eval_env(n, spawn_yaw=0.0)
+        stop = int(5 / 0.02)
+        sched = lambda t, e: _set(e, (0.5 if d < 0.5 else 0.3) if t < stop else 0.0, 0.0, 0.0, d)  # noqa: E731
+        fallen, _, tr = Rollout(net, env).run(steps, sched, ["vel_b"])
+        speed = np.linalg.norm(tr["vel_b"][stop + 150:, :, :2], axis=-1)
+        name = f"stop_after_walk_D{d:g}"
+        res[name] = {"D": d, "falls": int(fallen.sum()), "runs": n, "mean_speed_mps": float(speed.mean()),
+                     "max_run_mean_speed_mps": float(speed.mean(0).max())}
+        print(name, json.dumps(res[name]), flush=True)
     (out / "walk.json").write_text(json.dumps(res, indent=1))
     return res
 

@@ -286,6 +286,12 @@ def make_env_config(args, terrain) -> EnvConfig:
     cfg.dock_start_prob = args.dock_start_prob
     if args.ha_alpha1 is not None:
         cfg.rewards.ha_alpha1 = args.ha_alpha1
+    if args.ha_alpha0 is not None:
+        cfg.rewards.ha_alpha0 = args.ha_alpha0
+    cfg.rewards.follow_terrain = args.follow_terrain
+    cfg.rewards.stand_vel = args.stand_vel
+    if args.stand_prob is not None:
+        cfg.stand_prob = args.stand_prob
     return cfg
 
 
@@ -316,6 +322,12 @@ def main(argv=None) -> int:
     ap.add_argument("--dock-start-prob", type=float, default=0.3,
                     help="share of docking episodes that start with D = 1")
     ap.add_argument("--ha-alpha1", type=float, default=None, help="r_HA tilt weight with D = 1")
+    ap.add_argument("--ha-alpha0", type=float, default=None, help="r_HA tilt weight with D = 0")
+    ap.add_argument("--follow-terrain", type=float, default=0.0,
+                    help="weight of the D = 0 penalty on trunk tilt against the terrain plane (negative)")
+    ap.add_argument("--stand-vel", type=float, default=0.0,
+                    help="weight of the penalty on base speed at a zero command, either D (negative)")
+    ap.add_argument("--stand-prob", type=float, default=None, help="share of zero commands")
     ap.add_argument("--resume", type=Path, default=None)
     ap.add_argument("--reset-curriculum", action="store_true",
                     help="with --resume: start the command curriculum over (flat ground, forward first)")

@@ -237,3 +237,41 @@ def test_docking_episodes_placed_on_slope_flanks():
     for _ in range(25):
         _, _, _, done, _ = env.step(np.zeros((32, 12)))
     assert (env.ep_len == 25).all(), "a robot placed on a slope fell at once"
+
+
+def test_terrain_plane_reference_follows_the_slope():
+    """The D = 0 orientation prior's reference is the gravity a trunk parallel to the ground would
+    measure: nose-up facing uphill, nose-down facing downhill, rolled when the slope is to one side.
+    With D = 0 a trunk parallel to the incline costs nothing and a level one does; with D = 1 the
+    prior is off (r_HA asks for level)."""
+    hmap = T.fig5_terrain("slope", 10.0)
+    yaws = np.array([0.0, np.pi, np.pi / 2])
+    cfg = EnvConfig(num_envs=3, num_models=1, terrain="custom", randomise=False, default_start_prob=1.0)
+    cfg.rewards.follow_terrain = -10.0
+    env = AliengoEnv(cfg, seed=0, nthread=1, hmap=hmap, spawn_xy=(4.0, hmap.y0 + hmap.size_y / 2), spawn_yaw=yaws)
+    q = env._quantities()
+    ref = env.terrain_gravity(q)
+    s = np.sin(np.radians(10.0))
+    assert np.allclose(ref, [[-s, 0.0], [s, 0.0], [0.0, s]], atol=0.01), ref
+    env.docking[:] = 0.0
+    parallel = dict(q, grav=np.concatenate([ref, -np.sqrt(1 - (ref ** 2).sum(1, keepdims=True))], 1))
+    level = dict(q, grav=np.tile([0.0, 0.0, -1.0], (3, 1)))
+    assert np.allclose(env._rewards(parallel)[1]["follow_terrain"], 0.0)
+    assert np.allclose(env._rewards(level)[1]["follow_terrain"], -10.0 * s ** 2 * env.dt, rtol=0.05)
+    env.docking[:] = 1.0
+    assert np.allclose(env._rewards(level)[1]["follow_terrain"], 0.0)
+
+
+def test_zero_command_penalises_base_speed_for_either_d():
+    """A robot told to stand that still moves pays for its speed, docking or not; a walking one
+    does not."""
+    cfg = EnvConfig(num_envs=4, num_models=1, terrain="flat", randomise=False, default_start_prob=1.0)
+    cfg.rewards.stand_vel = -1.0
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    q = env._quantities()
+    vel = np.zeros((4, 3))
+    vel[:, 0] = 0.2
+    env.commands[:] = [[0, 0, 0], [0, 0, 0], [0.5, 0, 0], [0, 0, 0.5]]
+    env.docking[:] = [0.0, 1.0, 0.0, 1.0]
+    terms = env._rewards(dict(q, vel_b=vel))[1]
+    assert np.allclose(terms["stand_vel"], [-0.2 * env.dt, -0.2 * env.dt, 0.0, 0.0])
