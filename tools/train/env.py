@@ -51,6 +51,9 @@ class RewardWeights:
     ha_beta0: float = 0.05
     ha_beta1: float = 0.5
     ha_delta: float = 0.001
+    # the tilt weight rises from alpha0 to alpha1 over the first ha_ramp_s of D = 1 (levelling is
+    # asked for within 1 s): a robot need not walk level with D = 0 against a request that may come
+    ha_ramp_s: float = 0.0
     termination: float = -3.0    # once, on a fall (not on a time-out): dying early never pays
 
 
@@ -185,6 +188,7 @@ class AliengoEnv:
         self.cmd_dist = np.zeros(E)
         self.dock_time = np.zeros(E)
         self.dock_tilt = np.zeros(E)
+        self.since_dock_on = np.zeros(E)    # s since D became 1 (0 while D = 0)
         self.cmd_progress = 0.0
         self.terrain_unlocked = False
         self.max_level = 0
@@ -321,6 +325,7 @@ class AliengoEnv:
         self.cmd_dist[ids] = 0.0
         self.dock_time[ids] = 0.0
         self.dock_tilt[ids] = 0.0
+        self.since_dock_on[ids] = 0.0
         self.docking[ids] = (self.dock_enabled[ids] & (self.rng.random(n) < c.dock_start_prob)).astype(float)
         on = self.docking[ids] > 0.5
         self.dock_timer[ids] = np.where(on, self.rng.uniform(*c.dock_on_s, n), self.rng.uniform(*c.dock_off_s, n))
@@ -416,6 +421,7 @@ class AliengoEnv:
             self.ep_sums[k] += v
         # D schedule and docking statistics
         d1 = self.docking > 0.5
+        self.since_dock_on = np.where(d1, self.since_dock_on + self.dt, 0.0)
         self.dock_time[d1] += self.dt
         self.dock_tilt[d1] += (q["grav"][d1, 0] ** 2 + q["grav"][d1, 1] ** 2) * self.dt
         self.cmd_dist += np.linalg.norm(self.commands[:, :2], axis=1) * self.dt
@@ -477,7 +483,8 @@ class AliengoEnv:
         t["lin_vel_z"] = w.lin_vel_z * q["vel_b"][:, 2] ** 2
         g = q["grav"]
         d = self.docking
-        alpha = np.where(d > 0.5, w.ha_alpha1, w.ha_alpha0)
+        ramp = np.clip(self.since_dock_on / w.ha_ramp_s, 0.0, 1.0) if w.ha_ramp_s > 0 else 1.0
+        alpha = np.where(d > 0.5, w.ha_alpha0 + ramp * (w.ha_alpha1 - w.ha_alpha0), w.ha_alpha0)
         beta = np.where(d > 0.5, w.ha_beta1, w.ha_beta0)
         t["r_ha"] = -(alpha * np.maximum(g[:, 0] ** 2 + g[:, 1] ** 2 - w.ha_delta, 0.0)
                       + beta * (q["omega_b"][:, 0] ** 2 + q["omega_b"][:, 1] ** 2))

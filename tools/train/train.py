@@ -289,6 +289,7 @@ def make_env_config(args, terrain) -> EnvConfig:
     if args.ha_alpha0 is not None:
         cfg.rewards.ha_alpha0 = args.ha_alpha0
     cfg.rewards.follow_terrain = args.follow_terrain
+    cfg.rewards.ha_ramp_s = args.ha_ramp_s
     cfg.rewards.stand_vel = args.stand_vel
     if args.stand_prob is not None:
         cfg.stand_prob = args.stand_prob
@@ -323,6 +324,8 @@ def main(argv=None) -> int:
                     help="share of docking episodes that start with D = 1")
     ap.add_argument("--ha-alpha1", type=float, default=None, help="r_HA tilt weight with D = 1")
     ap.add_argument("--ha-alpha0", type=float, default=None, help="r_HA tilt weight with D = 0")
+    ap.add_argument("--ha-ramp-s", type=float, default=0.0,
+                    help="r_HA's tilt weight rises from alpha0 to alpha1 over this long after D = 1")
     ap.add_argument("--follow-terrain", type=float, default=0.0,
                     help="weight of the D = 0 penalty on trunk tilt against the terrain plane (negative)")
     ap.add_argument("--stand-vel", type=float, default=0.0,

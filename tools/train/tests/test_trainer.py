@@ -275,3 +275,23 @@ def test_zero_command_penalises_base_speed_for_either_d():
     env.docking[:] = [0.0, 1.0, 0.0, 1.0]
     terms = env._rewards(dict(q, vel_b=vel))[1]
     assert np.allclose(terms["stand_vel"], [-0.2 * env.dt, -0.2 * env.dt, 0.0, 0.0])
+
+
+def test_tilt_weight_ramps_up_over_the_first_second_of_docking():
+    """Right after D = 1 a tilted trunk costs what it does with D = 0, half-way through the ramp
+    the mean of both weights, after it the full D = 1 weight; the ramp restarts with each request."""
+    cfg = EnvConfig(num_envs=3, num_models=1, terrain="flat", randomise=False, default_start_prob=1.0)
+    w = cfg.rewards
+    w.ha_alpha0, w.ha_alpha1, w.ha_beta0, w.ha_beta1, w.ha_delta, w.ha_ramp_s = 0.0, 100.0, 0.0, 0.0, 0.0, 1.0
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    env.commands[:] = 0.0
+    env.docking[:] = 1.0
+    env.since_dock_on[:] = [0.0, 0.5, 2.0]
+    q = env._quantities()
+    tilted = dict(q, grav=np.tile([0.1, 0.0, -np.sqrt(0.99)], (3, 1)))
+    assert np.allclose(env._rewards(tilted)[1]["r_ha"], -np.array([0.0, 50.0, 100.0]) * 0.01 * env.dt)
+    env.step(np.zeros((3, 12)))
+    assert np.allclose(env.since_dock_on, [0.02, 0.52, 2.02])
+    env.docking[:] = 0.0
+    env.step(np.zeros((3, 12)))
+    assert np.all(env.since_dock_on == 0.0)
