@@ -490,7 +490,9 @@ class AliengoEnv:
                       + beta * (q["omega_b"][:, 0] ** 2 + q["omega_b"][:, 1] ** 2))
         if w.follow_terrain:
             g_ref = self.terrain_gravity(q)
-            t["follow_terrain"] = w.follow_terrain * np.sum((g[:, :2] - g_ref) ** 2, 1) * (d < 0.5)
+            # r_HA's dead zone: a trot's own pitching is free
+            dev = np.maximum(np.sum((g[:, :2] - g_ref) ** 2, 1) - w.ha_delta, 0.0)
+            t["follow_terrain"] = w.follow_terrain * dev * (d < 0.5)
         t["dof_acc"] = w.dof_acc * np.sum(((q["dq"] - self.dq_prev) / dt) ** 2, 1)
         kp = self.kp[self.model_idx]
         kd = self.kd[self.model_idx]

@@ -257,7 +257,8 @@ def test_terrain_plane_reference_follows_the_slope():
     parallel = dict(q, grav=np.concatenate([ref, -np.sqrt(1 - (ref ** 2).sum(1, keepdims=True))], 1))
     level = dict(q, grav=np.tile([0.0, 0.0, -1.0], (3, 1)))
     assert np.allclose(env._rewards(parallel)[1]["follow_terrain"], 0.0)
-    assert np.allclose(env._rewards(level)[1]["follow_terrain"], -10.0 * s ** 2 * env.dt, rtol=0.05)
+    dead_zone = cfg.rewards.ha_delta
+    assert np.allclose(env._rewards(level)[1]["follow_terrain"], -10.0 * (s ** 2 - dead_zone) * env.dt, rtol=0.05)
     env.docking[:] = 1.0
     assert np.allclose(env._rewards(level)[1]["follow_terrain"], 0.0)
 
