@@ -387,7 +387,7 @@ class AliengoEnv:
         self.last_actions[:] = self.actions
         self.actions[:] = a
         tgt = (O.DEFAULT_POSE_POLICY + 0.5 * a)[:, M.POLICY_TO_SDK]
-        tgt = np.clip(tgt, self.q_lim[:, 0], self.q_lim[:, 1])
+        tgt = np.clip(tgt, M.TARGET_LIMITS_SDK[:, 0], M.TARGET_LIMITS_SDK[:, 1])
         nu = 12
         for k in range(M.DECIMATION):
             late = self.delay > k

@@ -42,6 +42,14 @@ Q_LIMITS_SDK = np.array([
     _HIP_R, (-0.524, 3.927), (-2.775, -0.611),
     _HIP_L, (-0.524, 3.927), (-2.775, -0.611),
 ])
+# the mechanical stops (the calf's -0.646 lies inside the SDK's -0.611) and where the deployment
+# lets joint targets lie: the SDK range, 2 x stop_margin_rad (0.05) inside the stops
+# (`JointsConfig::target_limits_rad`); training must clamp its targets the same way, or the policy
+# learns to push calf targets to -0.611 and the deployment cuts them off at -0.746
+_MECH = np.array([(-1.2217, 1.2217), (-2.094, 4.189), (-2.775, -0.646)] * 4)
+STOP_MARGIN = 0.05
+TARGET_LIMITS_SDK = np.stack([np.maximum(Q_LIMITS_SDK[:, 0], _MECH[:, 0] + 2 * STOP_MARGIN),
+                              np.minimum(Q_LIMITS_SDK[:, 1], _MECH[:, 1] - 2 * STOP_MARGIN)], 1)
 
 
 @dataclass

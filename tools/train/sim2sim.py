@@ -74,7 +74,7 @@ def run(onnx_path, secs=20.0, vx=0.5, wz=0.0, dock_at=None, dock_vx=0.3, seed=0,
                 a = np.clip(actions.astype(float), -100, 100)
                 last_action = a
                 q_pol = O.DEFAULT_POSE_POLICY + 0.5 * a[0]
-                pending = np.clip(q_pol[M.POLICY_TO_SDK], M.Q_LIMITS_SDK[:, 0], M.Q_LIMITS_SDK[:, 1])
+                pending = np.clip(q_pol[M.POLICY_TO_SDK], M.TARGET_LIMITS_SDK[:, 0], M.TARGET_LIMITS_SDK[:, 1])
                 vb = O.quat_rotate_inverse(d.qpos[3:7][None], d.qvel[0:3][None])[0]
                 rec["t"].append(t)
                 rec["vx"].append(vb[0])

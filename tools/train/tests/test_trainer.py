@@ -296,3 +296,24 @@ def test_tilt_weight_ramps_up_over_the_first_second_of_docking():
     env.docking[:] = 0.0
     env.step(np.zeros((3, 12)))
     assert np.all(env.since_dock_on == 0.0)
+
+
+def test_targets_are_clamped_where_the_deployment_clamps_them():
+    """The training environment clamps joint targets to the deployment's target limits (the SDK
+    range, 2 x stop_margin_rad inside the mechanical stops, from config/aliengo.toml): a policy
+    that learnt to push its calf targets up to the SDK's -0.611 would be cut off at -0.746 on the
+    robot."""
+    import tomllib
+    j = tomllib.loads((_ROOT / "config" / "aliengo.toml").read_text())["joints"]
+    m = 2 * j["stop_margin_rad"]
+    left = [(max(lo, mlo + m), min(hi, mhi - m)) for (lo, hi), (mlo, mhi) in
+            [(j["hip_limits_rad"], j["mech_hip_limits_rad"]), (j["thigh_limits_rad"], j["mech_thigh_limits_rad"]),
+             (j["calf_limits_rad"], j["mech_calf_limits_rad"])]]
+    right = [(-left[0][1], -left[0][0])] + left[1:]
+    want = np.array(right + left + right + left)   # SDK order FR, FL, RR, RL
+    np.testing.assert_allclose(M.TARGET_LIMITS_SDK, want, atol=1e-9)
+    cfg = EnvConfig(num_envs=2, num_models=1, terrain="flat", randomise=False, default_start_prob=1.0)
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    env.step(np.full((2, 12), 100.0))   # every target pushed past its upper limit
+    np.testing.assert_allclose(env.target_sdk, np.tile(want[:, 1], (2, 1)))
+    assert np.isclose(env.target_sdk[0, 2], -0.746)
