@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+import tomllib
 
 import mujoco
 import numpy as np
@@ -32,24 +33,32 @@ DEFAULT_POSE_SDK = DEFAULT_POSE_POLICY[POLICY_TO_SDK]
 KP, KD = 40.0, 2.0
 DT = 0.005
 DECIMATION = 4
-# joint limits of the deployment configuration (config/aliengo.toml), SDK order: left hips
-# -0.873 .. 1.047, right hips mirrored; thigh -0.524 .. 3.927; calf -2.775 .. -0.611
-_HIP_L = (-0.873, 1.047)
-_HIP_R = (-1.047, 0.873)
-Q_LIMITS_SDK = np.array([
-    _HIP_R, (-0.524, 3.927), (-2.775, -0.611),
-    _HIP_L, (-0.524, 3.927), (-2.775, -0.611),
-    _HIP_R, (-0.524, 3.927), (-2.775, -0.611),
-    _HIP_L, (-0.524, 3.927), (-2.775, -0.611),
-])
-# the mechanical stops (the calf's -0.646 lies inside the SDK's -0.611) and where the deployment
-# lets joint targets lie: the SDK range, 2 x stop_margin_rad (0.05) inside the stops
-# (`JointsConfig::target_limits_rad`); training must clamp its targets the same way, or the policy
-# learns to push calf targets to -0.611 and the deployment cuts them off at -0.746
-_MECH = np.array([(-1.2217, 1.2217), (-2.094, 4.189), (-2.775, -0.646)] * 4)
-STOP_MARGIN = 0.05
-TARGET_LIMITS_SDK = np.stack([np.maximum(Q_LIMITS_SDK[:, 0], _MECH[:, 0] + 2 * STOP_MARGIN),
-                              np.minimum(Q_LIMITS_SDK[:, 1], _MECH[:, 1] - 2 * STOP_MARGIN)], 1)
+# joint limits from the deployment configuration (config/aliengo.toml [joints], left legs; right
+# hips mirrored), SDK order FR, FL, RR, RL: the SDK range, and where the deployment lets joint
+# targets lie (`JointsConfig::target_limits_rad`: the SDK range, 2 x stop_margin_rad inside the
+# mechanical stops). Training must clamp its targets the same way, or the policy learns to push
+# calf targets to the SDK's -0.611 and the deployment cuts them off at -0.746.
+CONFIG_PATH = REPO_ROOT / "config" / "aliengo.toml"
+
+
+def _joint_limits_sdk():
+    j = tomllib.loads(CONFIG_PATH.read_text())["joints"]
+    m = 2 * j["stop_margin_rad"]
+    sdk, target = [], []
+    for part in ("hip", "thigh", "calf"):
+        lo, hi = j[f"{part}_limits_rad"]
+        mlo, mhi = j[f"mech_{part}_limits_rad"]
+        sdk.append((lo, hi))
+        target.append((max(lo, mlo + m), min(hi, mhi - m)))
+
+    def legs(left):
+        right = [(-left[0][1], -left[0][0])] + left[1:]
+        return np.array(right + left + right + left)
+
+    return legs(sdk), legs(target)
+
+
+Q_LIMITS_SDK, TARGET_LIMITS_SDK = _joint_limits_sdk()
 
 
 @dataclass
