@@ -401,7 +401,8 @@ pub fn walk_for(
         let left = hold.saturating_sub(t0.elapsed());
         std::thread::sleep(left.min(WALK_RENEW_PERIOD));
         let left = hold.saturating_sub(t0.elapsed());
-        if left.is_zero() {
+        if !needs_renewal(left) {
+            std::thread::sleep(left);
             return Ok(WalkEnd::Done);
         }
         let r = call(
@@ -414,6 +415,15 @@ pub fn walk_for(
             return Ok(WalkEnd::Ended(r));
         }
     }
+}
+
+/// Whether [`walk_for`] renews its command with `left` to go. Not in the last
+/// [`WALK_RENEW_PERIOD`]: the renewal before it already holds the command to its end
+/// (`command.timeout_s` is at least 0.25 s, two periods), and one sent with a few milliseconds
+/// left can reach the service a tick after the command has lapsed and be refused, turning a
+/// completed walk into a failure.
+pub fn needs_renewal(left: Duration) -> bool {
+    left > WALK_RENEW_PERIOD
 }
 
 /// How a [`walk_for`] ended.
@@ -451,5 +461,41 @@ pub fn latest_state(instance: &str, timeout: Duration) -> Result<LocoState, IpcE
             return Err(IpcError::NoService(instance.to_owned()));
         }
         std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `walk_for`'s schedule against the service's rule (each request holds the command for
+    /// its `hold_s`, at most `command.timeout_s`): the command stays in force to the walk's end
+    /// at the smallest timeout the configuration allows, with the sleeps overshooting, and no
+    /// renewal goes out with less than a period left.
+    #[test]
+    fn renewals_hold_a_walk_to_its_end_and_stop_a_period_before_it() {
+        let timeout_s: f64 = 0.25; // config: command.timeout_s >= 0.25
+        let period = WALK_RENEW_PERIOD.as_secs_f64();
+        for hold_s in [0.05_f64, 0.15, 0.2, 0.35, 1.0, 20.0] {
+            for overshoot_s in [0.0, 0.0005, 0.01] {
+                let mut t: f64 = 0.0;
+                let mut until = hold_s.min(timeout_s);
+                loop {
+                    let left = hold_s - t;
+                    t += left.min(period) + overshoot_s;
+                    let left = (hold_s - t).max(0.0);
+                    assert!(until >= t.min(hold_s), "lapsed at {t} of {hold_s}");
+                    if !needs_renewal(Duration::from_secs_f64(left)) {
+                        break;
+                    }
+                    assert!(left > period);
+                    until = t + left.min(timeout_s);
+                }
+                assert!(
+                    until >= hold_s - 1e-9,
+                    "{hold_s} s walk held only to {until}"
+                );
+            }
+        }
     }
 }
