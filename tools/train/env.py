@@ -45,6 +45,9 @@ class RewardWeights:
     # D = 0 orientation prior against the terrain plane under the robot, not against gravity: a
     # walking robot's trunk follows the slope and only D = 1 asks for a level one
     follow_terrain: float = 0.0
+    # its dead zone on |g_xy - g_ref|^2; None: r_HA's delta. A smaller one asks the trunk to follow
+    # a gentle slope too (delta 0.001 leaves 1.8 degrees free, a third of a 5 degree incline)
+    follow_delta: float | None = None
     # r_HA = alpha(D) max(gx^2 + gy^2 - delta, 0) + beta(D) (wx^2 + wy^2), entered with a minus
     ha_alpha0: float = 0.2
     ha_alpha1: float = 10.0
@@ -491,7 +494,8 @@ class AliengoEnv:
         if w.follow_terrain:
             g_ref = self.terrain_gravity(q)
             # r_HA's dead zone: a trot's own pitching is free
-            dev = np.maximum(np.sum((g[:, :2] - g_ref) ** 2, 1) - w.ha_delta, 0.0)
+            delta = w.ha_delta if w.follow_delta is None else w.follow_delta
+            dev = np.maximum(np.sum((g[:, :2] - g_ref) ** 2, 1) - delta, 0.0)
             t["follow_terrain"] = w.follow_terrain * dev * (d < 0.5)
         t["dof_acc"] = w.dof_acc * np.sum(((q["dq"] - self.dq_prev) / dt) ** 2, 1)
         kp = self.kp[self.model_idx]

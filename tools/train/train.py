@@ -289,6 +289,7 @@ def make_env_config(args, terrain) -> EnvConfig:
     if args.ha_alpha0 is not None:
         cfg.rewards.ha_alpha0 = args.ha_alpha0
     cfg.rewards.follow_terrain = args.follow_terrain
+    cfg.rewards.follow_delta = args.follow_delta
     cfg.rewards.ha_ramp_s = args.ha_ramp_s
     cfg.rewards.stand_vel = args.stand_vel
     if args.stand_prob is not None:
@@ -328,6 +329,8 @@ def main(argv=None) -> int:
                     help="r_HA's tilt weight rises from alpha0 to alpha1 over this long after D = 1")
     ap.add_argument("--follow-terrain", type=float, default=0.0,
                     help="weight of the D = 0 penalty on trunk tilt against the terrain plane (negative)")
+    ap.add_argument("--follow-delta", type=float, default=None,
+                    help="dead zone of --follow-terrain on |g_xy - g_ref|^2 (default: r_HA's delta)")
     ap.add_argument("--stand-vel", type=float, default=0.0,
                     help="weight of the penalty on base speed at a zero command, either D (negative)")
     ap.add_argument("--stand-prob", type=float, default=None, help="share of zero commands")

@@ -261,6 +261,16 @@ def test_terrain_plane_reference_follows_the_slope():
     assert np.allclose(env._rewards(level)[1]["follow_terrain"], -10.0 * (s ** 2 - dead_zone) * env.dt, rtol=0.05)
     env.docking[:] = 1.0
     assert np.allclose(env._rewards(level)[1]["follow_terrain"], 0.0)
+    # its own dead zone, when given, replaces r_HA's: a trunk 2 degrees off the plane is free
+    # under r_HA's (1.8 degrees) only just, and pays under a 1 degree one
+    env.docking[:] = 0.0
+    two_deg = np.radians(2.0)
+    off = dict(q, grav=np.concatenate([ref + [[np.sin(two_deg), 0.0]] * 3, -np.ones((3, 1))], 1))
+    cfg.rewards.follow_delta = np.sin(np.radians(1.0)) ** 2
+    small = env._rewards(off)[1]["follow_terrain"]
+    assert np.allclose(small, -10.0 * (np.sin(two_deg) ** 2 - cfg.rewards.follow_delta) * env.dt, rtol=0.05), small
+    cfg.rewards.follow_delta = 0.01
+    assert np.allclose(env._rewards(off)[1]["follow_terrain"], 0.0)
 
 
 def test_zero_command_penalises_base_speed_for_either_d():
