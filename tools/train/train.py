@@ -276,28 +276,24 @@ class Runner:
         return out
 
 
+# Options that set one field of the environment's configuration (EnvConfig) or of its reward
+# weights (EnvConfig.rewards); an option left out (None) keeps the dataclass's default.
+ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max_level", "dock_start_prob",
+               "stand_prob")
+REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel")
+
+
 def make_env_config(args, terrain) -> EnvConfig:
     cfg = EnvConfig(num_envs=args.num_envs, num_models=args.num_models, terrain=terrain)
-    if args.levels:
-        cfg.levels = args.levels
-    cfg.dock_slope_prob = args.dock_slope_prob
-    cfg.dock_episode_prob = args.dock_episode_prob
-    cfg.dock_slope_max_level = args.dock_slope_max_level
-    cfg.dock_start_prob = args.dock_start_prob
-    if args.ha_alpha1 is not None:
-        cfg.rewards.ha_alpha1 = args.ha_alpha1
-    if args.ha_alpha0 is not None:
-        cfg.rewards.ha_alpha0 = args.ha_alpha0
-    cfg.rewards.follow_terrain = args.follow_terrain
-    cfg.rewards.follow_delta = args.follow_delta
-    cfg.rewards.ha_ramp_s = args.ha_ramp_s
-    cfg.rewards.stand_vel = args.stand_vel
-    if args.stand_prob is not None:
-        cfg.stand_prob = args.stand_prob
+    for target, names in ((cfg, ENV_OPTIONS), (cfg.rewards, REWARD_OPTIONS)):
+        for name in names:
+            value = getattr(args, name)
+            if value is not None:
+                setattr(target, name, value)
     return cfg
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run-dir", type=Path, required=True)
     ap.add_argument("--num-envs", type=int, default=512)
@@ -305,7 +301,7 @@ def main(argv=None) -> int:
     ap.add_argument("--terrain", choices=["auto", "curriculum", "flat"], default="auto",
                     help="auto: flat ground (a plane, fast) until the command curriculum reaches 0.5, "
                          "then the terrain curriculum")
-    ap.add_argument("--levels", type=int, default=0)
+    ap.add_argument("--levels", type=int, default=None)
     ap.add_argument("--iters", type=int, default=3000)
     ap.add_argument("--steps-per-env", type=int, default=24)
     ap.add_argument("--actor-hidden", type=int, nargs=3, default=[128, 64, 32])
@@ -315,23 +311,23 @@ def main(argv=None) -> int:
                     help="upper bound on the action std (the deterministic policy must walk by itself)")
     ap.add_argument("--entropy-coef", type=float, default=0.005)
     ap.add_argument("--desired-kl", type=float, default=0.01, help="the adaptive learning rate's KL target")
-    ap.add_argument("--dock-slope-prob", type=float, default=0.0,
+    ap.add_argument("--dock-slope-prob", type=float, default=None,
                     help="share of docking episodes placed on a slope flank (any heading)")
-    ap.add_argument("--dock-episode-prob", type=float, default=0.6,
+    ap.add_argument("--dock-episode-prob", type=float, default=None,
                     help="share of episodes with docking requests (once the command curriculum is half-way)")
-    ap.add_argument("--dock-slope-max-level", type=int, default=5,
+    ap.add_argument("--dock-slope-max-level", type=int, default=None,
                     help="steepest slope level for the docking episodes (0.6 / 9 rise per metre a level)")
-    ap.add_argument("--dock-start-prob", type=float, default=0.3,
+    ap.add_argument("--dock-start-prob", type=float, default=None,
                     help="share of docking episodes that start with D = 1")
     ap.add_argument("--ha-alpha1", type=float, default=None, help="r_HA tilt weight with D = 1")
     ap.add_argument("--ha-alpha0", type=float, default=None, help="r_HA tilt weight with D = 0")
-    ap.add_argument("--ha-ramp-s", type=float, default=0.0,
+    ap.add_argument("--ha-ramp-s", type=float, default=None,
                     help="r_HA's tilt weight rises from alpha0 to alpha1 over this long after D = 1")
-    ap.add_argument("--follow-terrain", type=float, default=0.0,
+    ap.add_argument("--follow-terrain", type=float, default=None,
                     help="weight of the D = 0 penalty on trunk tilt against the terrain plane (negative)")
     ap.add_argument("--follow-delta", type=float, default=None,
                     help="dead zone of --follow-terrain on |g_xy - g_ref|^2 (default: r_HA's delta)")
-    ap.add_argument("--stand-vel", type=float, default=0.0,
+    ap.add_argument("--stand-vel", type=float, default=None,
                     help="weight of the penalty on base speed at a zero command, either D (negative)")
     ap.add_argument("--stand-prob", type=float, default=None, help="share of zero commands")
     ap.add_argument("--resume", type=Path, default=None)
@@ -344,7 +340,11 @@ def main(argv=None) -> int:
                          "core is taken by another process)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quiet", action="store_true")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     # SIGTERM ends the run like Ctrl-C: the finally clause below saves the last iteration
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     torch.set_num_threads(args.torch_threads)

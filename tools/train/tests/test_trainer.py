@@ -327,3 +327,18 @@ def test_targets_are_clamped_where_the_deployment_clamps_them():
     env.step(np.full((2, 12), 100.0))   # every target pushed past its upper limit
     np.testing.assert_allclose(env.target_sdk, np.tile(want[:, 1], (2, 1)))
     assert np.isclose(env.target_sdk[0, 2], -0.746)
+
+
+def test_training_options_set_their_fields_and_leave_the_rest_alone():
+    """Each environment option of `train` lands in the field of the same name; options left out
+    keep EnvConfig's defaults (a resumed run is not silently reconfigured)."""
+    from tools.train import train as TR
+    base = TR.make_env_config(TR.parser().parse_args(["--run-dir", "x"]), "flat")
+    assert base == EnvConfig(num_envs=base.num_envs, num_models=base.num_models, terrain="flat")
+    argv = ["--run-dir", "x"]
+    for i, name in enumerate(TR.ENV_OPTIONS + TR.REWARD_OPTIONS):
+        argv += ["--" + name.replace("_", "-"), str(i + 2)]
+    cfg = TR.make_env_config(TR.parser().parse_args(argv), "flat")
+    for i, name in enumerate(TR.ENV_OPTIONS + TR.REWARD_OPTIONS):
+        target = cfg if name in TR.ENV_OPTIONS else cfg.rewards
+        assert getattr(target, name) == i + 2, name
