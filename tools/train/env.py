@@ -100,6 +100,9 @@ class EnvConfig:
     # heading) instead of its curriculum tile: levelling is learnt where it is hard, whatever the
     # terrain curriculum has reached; its level is left alone at its end
     dock_slope_prob: float = 0.0
+    # an episode without docking requests placed there too (D = 0 all along): walking on inclines
+    # with the trunk along the ground, at D = 0's speeds, beyond what the terrain curriculum reached
+    slope_walk_prob: float = 0.0
     dock_slope_max_level: int = 5        # 5 of 9: 0.33 rise per metre, 18 degrees
     stand_prob: float = 0.1
     straight_prob: float = 0.4
@@ -187,7 +190,7 @@ class AliengoEnv:
         self.level = np.zeros(E, dtype=np.int64)
         self.col = self.rng.integers(0, len(self.terrain.columns), E)
         self.origin = np.zeros((E, 2))
-        self.on_dock_slope = np.zeros(E, bool)
+        self.on_flank = np.zeros(E, bool)
         self.cmd_dist = np.zeros(E)
         self.dock_time = np.zeros(E)
         self.dock_tilt = np.zeros(E)
@@ -278,10 +281,12 @@ class AliengoEnv:
         else:
             cx = cx + self.rng.uniform(-0.8, 0.8, n)
             cy = cy + self.rng.uniform(-0.8, 0.8, n)
-        self.on_dock_slope[ids] = False
+        self.on_flank[ids] = False
         slope_cols = self.slope_cols
-        if c.dock_slope_prob > 0 and c.terrain == "curriculum" and self.spawn_xy is None and slope_cols:
-            sel = self.dock_enabled[ids] & (self.rng.random(n) < c.dock_slope_prob)
+        if (c.dock_slope_prob > 0 or c.slope_walk_prob > 0) and c.terrain == "curriculum" \
+                and self.spawn_xy is None and slope_cols:
+            p_flank = np.where(self.dock_enabled[ids], c.dock_slope_prob, c.slope_walk_prob)
+            sel = self.rng.random(n) < p_flank
             k = int(sel.sum())
             if k:
                 top = min(c.dock_slope_max_level, self.terrain.levels - 1)
@@ -290,7 +295,7 @@ class AliengoEnv:
                 sx, sy = self.terrain.tile_centre(lv, col)
                 sx, sy = self._flank_point(sx, sy, k)
                 cx[sel], cy[sel] = sx, sy
-                self.on_dock_slope[ids[sel]] = True
+                self.on_flank[ids[sel]] = True
         self.origin[ids] = np.stack([cx, cy], 1)
         qpos = np.tile(self._key_qpos, (n, 1))
         qpos[:, 0] = cx
@@ -365,8 +370,8 @@ class AliengoEnv:
         tilt = self.dock_tilt[ids] / np.maximum(self.dock_time[ids], 1e-6)
         up &= ~docked | (tilt < 0.0025)
         down = (dist < 0.4 * self.cmd_dist[ids]) & ~up
-        # an episode placed on a docking slope was not on its curriculum tile
-        placed = self.on_dock_slope[ids]
+        # an episode placed on a slope flank was not on its curriculum tile
+        placed = self.on_flank[ids]
         up &= ~placed
         down &= ~placed
         lv = self.level[ids] + up.astype(int) - down.astype(int)
@@ -576,7 +581,7 @@ class AliengoEnv:
         self.episode_log.setdefault("ep_len_s", []).append(float(np.mean(secs)))
         self.episode_log.setdefault("terrain_level", []).append(float(np.mean(self.level)))
         # |g_xy| (RMS over the time with D = 1) of the episodes that docked on a slope flank
-        sl = ids[self.on_dock_slope[ids] & (self.dock_time[ids] > 1.0)]
+        sl = ids[self.on_flank[ids] & (self.dock_time[ids] > 1.0)]
         if len(sl):
             tilt = np.sqrt(self.dock_tilt[sl] / self.dock_time[sl])
             self.episode_log.setdefault("dock_slope_gxy", []).extend(tilt.tolist())

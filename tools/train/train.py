@@ -279,7 +279,7 @@ class Runner:
 # Options that set one field of the environment's configuration (EnvConfig) or of its reward
 # weights (EnvConfig.rewards); an option left out (None) keeps the dataclass's default.
 ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max_level", "dock_start_prob",
-               "stand_prob")
+               "slope_walk_prob", "stand_prob")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel")
 
 
@@ -313,6 +313,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--desired-kl", type=float, default=0.01, help="the adaptive learning rate's KL target")
     ap.add_argument("--dock-slope-prob", type=float, default=None,
                     help="share of docking episodes placed on a slope flank (any heading)")
+    ap.add_argument("--slope-walk-prob", type=float, default=None,
+                    help="share of episodes without docking requests placed on a slope flank (D = 0 throughout)")
     ap.add_argument("--dock-episode-prob", type=float, default=None,
                     help="share of episodes with docking requests (once the command curriculum is half-way)")
     ap.add_argument("--dock-slope-max-level", type=int, default=None,

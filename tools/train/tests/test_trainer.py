@@ -218,7 +218,7 @@ def test_docking_episodes_placed_on_slope_flanks():
                     dock_episode_prob=1.0, dock_episode_prob_early=1.0, dock_slope_prob=1.0,
                     dock_slope_max_level=3, randomise=False)
     env = AliengoEnv(cfg, seed=1, nthread=1)
-    assert env.on_dock_slope.all() and env.dock_enabled.all()
+    assert env.on_flank.all() and env.dock_enabled.all()
     x, y = env.state[:, 1], env.state[:, 2]
     h = env.hmap
     grad = np.hypot(h.height_at(x + 0.05, y) - h.height_at(x - 0.05, y),
@@ -237,6 +237,23 @@ def test_docking_episodes_placed_on_slope_flanks():
     for _ in range(25):
         _, _, _, done, _ = env.step(np.zeros((32, 12)))
     assert (env.ep_len == 25).all(), "a robot placed on a slope fell at once"
+
+
+def test_episodes_without_docking_walk_on_slope_flanks_with_d_0():
+    """slope_walk_prob places the episodes that have no docking request on the slope flanks, and
+    they keep D = 0 there; dock_slope_prob alone leaves them on their curriculum tiles."""
+    cols = ["slope", "stairs_up", "rough_slope"]
+    base = dict(num_envs=16, num_models=1, terrain="curriculum", levels=4, columns=cols,
+                dock_episode_prob=0.0, dock_episode_prob_early=0.0, dock_slope_max_level=3, randomise=False)
+    env = AliengoEnv(EnvConfig(**base, dock_slope_prob=1.0), seed=1, nthread=1)
+    assert not env.on_flank.any()
+    env = AliengoEnv(EnvConfig(**base, slope_walk_prob=1.0), seed=1, nthread=1)
+    assert env.on_flank.all() and not env.dock_enabled.any()
+    ref = env.terrain_gravity(env._quantities())
+    assert (np.linalg.norm(ref, axis=1) > 0.05).all(), ref   # sloped ground under every robot
+    for _ in range(200):
+        env.step(np.zeros((16, 12)))
+        assert (env.docking == 0.0).all()
 
 
 def test_terrain_plane_reference_follows_the_slope():
