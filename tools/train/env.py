@@ -42,6 +42,9 @@ class RewardWeights:
     # a zero command, either D: |v_xy| of the base (linear: its pull does not fade near zero, where
     # the exponential tracking reward is flat and a trot in place drifts off)
     stand_vel: float = 0.0
+    # D = 1: |v_cmd_xy - v_xy|, linear: at the docking speeds the exponential tracking reward is
+    # nearly flat (0.08 m/s short of 0.3 costs 4 % of it), so levelling by slowing down paid
+    dock_track: float = 0.0
     # D = 0 orientation prior against the terrain plane under the robot, not against gravity: a
     # walking robot's trunk follows the slope and only D = 1 asks for a level one
     follow_terrain: float = 0.0
@@ -547,6 +550,7 @@ class AliengoEnv:
         # on an incline is what the legs' deviation is for
         t["stand_still"] = w.stand_still * np.sum(np.abs(qj - M.DEFAULT_POSE_SDK), 1) * ~moving * (d < 0.5)
         t["stand_vel"] = w.stand_vel * np.linalg.norm(q["vel_b"][:, :2], axis=1) * ~moving
+        t["dock_track"] = w.dock_track * np.sqrt(lin_err) * (d > 0.5)
         t = {k: v * dt for k, v in t.items()}
         self._lin_err = lin_err
         return sum(t.values()), t

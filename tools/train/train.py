@@ -280,7 +280,8 @@ class Runner:
 # weights (EnvConfig.rewards); an option left out (None) keeps the dataclass's default.
 ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max_level", "dock_start_prob",
                "slope_walk_prob", "stand_prob")
-REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel")
+REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel",
+                  "dock_track")
 
 
 def make_env_config(args, terrain) -> EnvConfig:
@@ -331,6 +332,8 @@ def parser() -> argparse.ArgumentParser:
                     help="dead zone of --follow-terrain on |g_xy - g_ref|^2 (default: r_HA's delta)")
     ap.add_argument("--stand-vel", type=float, default=None,
                     help="weight of the penalty on base speed at a zero command, either D (negative)")
+    ap.add_argument("--dock-track", type=float, default=None,
+                    help="weight of the D = 1 penalty on the horizontal speed error, linear (negative)")
     ap.add_argument("--stand-prob", type=float, default=None, help="share of zero commands")
     ap.add_argument("--resume", type=Path, default=None)
     ap.add_argument("--reset-curriculum", action="store_true",

@@ -305,6 +305,21 @@ def test_zero_command_penalises_base_speed_for_either_d():
     assert np.allclose(terms["stand_vel"], [-0.2 * env.dt, -0.2 * env.dt, 0.0, 0.0])
 
 
+def test_docking_pays_for_its_speed_error_linearly():
+    """With D = 1 a robot 0.1 m/s short of its command pays 0.1 x the weight (an exponential
+    reward would barely notice); with D = 0 the term is off."""
+    cfg = EnvConfig(num_envs=3, num_models=1, terrain="flat", randomise=False, default_start_prob=1.0)
+    cfg.rewards.dock_track = -2.0
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    q = env._quantities()
+    vel = np.zeros((3, 3))
+    vel[:, 0] = [0.2, 0.3, 0.2]
+    env.commands[:] = [[0.3, 0, 0], [0.3, 0, 0], [0.3, 0, 0]]
+    env.docking[:] = [1.0, 1.0, 0.0]
+    terms = env._rewards(dict(q, vel_b=vel))[1]
+    assert np.allclose(terms["dock_track"], [-0.2 * env.dt, 0.0, 0.0])
+
+
 def test_tilt_weight_ramps_up_over_the_first_second_of_docking():
     """Right after D = 1 a tilted trunk costs what it does with D = 0, half-way through the ramp
     the mean of both weights, after it the full D = 1 weight; the ramp restarts with each request."""
