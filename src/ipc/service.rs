@@ -422,7 +422,7 @@ pub fn walk_for(
 /// (`command.timeout_s` is at least 0.25 s, two periods), and one sent with a few milliseconds
 /// left can reach the service a tick after the command has lapsed and be refused, turning a
 /// completed walk into a failure.
-pub fn needs_renewal(left: Duration) -> bool {
+fn needs_renewal(left: Duration) -> bool {
     left > WALK_RENEW_PERIOD
 }
 

@@ -501,7 +501,7 @@ class AliengoEnv:
                       + beta * (q["omega_b"][:, 0] ** 2 + q["omega_b"][:, 1] ** 2))
         if w.follow_terrain:
             g_ref = self.terrain_gravity(q)
-            # r_HA's dead zone: a trot's own pitching is free
+            # a dead zone (r_HA's unless follow_delta): a trot's own pitching is free
             delta = w.ha_delta if w.follow_delta is None else w.follow_delta
             dev = np.maximum(np.sum((g[:, :2] - g_ref) ** 2, 1) - delta, 0.0)
             t["follow_terrain"] = w.follow_terrain * dev * (d < 0.5)
@@ -534,7 +534,6 @@ class AliengoEnv:
         self.stance_time = np.where(contact, self.stance_time + dt, 0.0)
         t["air_limit"] = w.air_limit * np.sum(np.clip(self.air_time - 0.5, 0, None), 1)
         t["stance_limit"] = w.stance_limit * np.sum(np.clip(self.stance_time - 0.6, 0, None), 1) * moving
-        moving = (np.linalg.norm(cmd[:, :2], axis=1) > 0.05) | (np.abs(cmd[:, 2]) > 0.1)
         t["feet_air_time"] = w.feet_air_time * np.sum((self.air_time - c.air_time_target) * first, 1) * moving
         self.air_time *= ~filt
         self.last_contact = contact

@@ -319,7 +319,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--dock-episode-prob", type=float, default=None,
                     help="share of episodes with docking requests (once the command curriculum is half-way)")
     ap.add_argument("--dock-slope-max-level", type=int, default=None,
-                    help="steepest slope level for the docking episodes (0.6 / 9 rise per metre a level)")
+                    help="steepest slope level for the flank episodes, docking or not (0.6 / 9 rise per metre a level)")
     ap.add_argument("--dock-start-prob", type=float, default=None,
                     help="share of docking episodes that start with D = 1")
     ap.add_argument("--ha-alpha1", type=float, default=None, help="r_HA tilt weight with D = 1")
