@@ -13,6 +13,9 @@ import export_onnx as E
 import himha_net
 from conftest import REPO_ROOT, TOOLS
 
+# One export CLI run on a test checkpoint; past this it counts as hung (killed, and fails).
+EXPORT_TIMEOUT_S = 120
+
 
 def _checkpoint(tmp_path, obs_dim=46, history_len=6, strided=True, name="model_1500.pt", **kw):
     sd = W.make_himloco_state_dict(obs_dim, history_len, **kw)
@@ -225,11 +228,13 @@ def test_cli(tmp_path):
     out = tmp_path / "cli.onnx"
     r = subprocess.run([sys.executable, str(TOOLS / "export_onnx.py"), str(ckpt), "--out", str(out),
                         "--variant", "auto", "--history-len", "6"],
-                       capture_output=True, text=True, cwd=REPO_ROOT)
+                       capture_output=True, text=True, cwd=REPO_ROOT,
+                       timeout=EXPORT_TIMEOUT_S)
     assert r.returncode == 0, r.stderr
     assert "variant himha, N = 46, H = 6" in r.stdout and out.exists()
     r = subprocess.run([sys.executable, str(TOOLS / "export_onnx.py"), str(ckpt), "--out",
                         str(tmp_path / "no.onnx"), "--variant", "himloco"],
-                       capture_output=True, text=True, cwd=REPO_ROOT)
+                       capture_output=True, text=True, cwd=REPO_ROOT,
+                       timeout=EXPORT_TIMEOUT_S)
     assert r.returncode == 2 and "error:" in r.stderr and "N = 46" in r.stderr
     assert not (tmp_path / "no.onnx").exists()

@@ -56,7 +56,22 @@ chunk_interval_s = 0.25
     return cfg
 
 
-def start(himha: Path, tmp_path: Path, duration_s: float):
+@pytest.fixture
+def children():
+    """The processes a test starts: whatever is still running at its end, passed or failed, is
+    killed (and reaped, bounded)."""
+    procs = []
+    yield procs
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+        try:
+            p.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+def start(himha: Path, tmp_path: Path, duration_s: float, children: list):
     inst = f"pyrec-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     out = tmp_path / "rec"
     env = dict(os.environ, HIMHA_LOG="warn")
@@ -65,10 +80,12 @@ def start(himha: Path, tmp_path: Path, duration_s: float):
          "--no-link", "--instance", inst],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )
+    children.append(sim)
     rec = subprocess.Popen(
         [himha, "record", "--config", sim_config(tmp_path), "--instance", inst, "--out", out],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )
+    children.append(rec)
     return sim, rec, out
 
 
@@ -104,8 +121,8 @@ def check_imu(imu):
     assert abs(gz + math.cos(math.radians(15.0))) < 2e-3, gz
 
 
-def test_a_sim_run_is_recorded_and_reads_back(himha, tmp_path):
-    sim, rec, out = start(himha, tmp_path, 6.0)
+def test_a_sim_run_is_recorded_and_reads_back(himha, tmp_path, children):
+    sim, rec, out = start(himha, tmp_path, 6.0, children)
     sim_out, sim_err = sim.communicate(timeout=120)
     assert sim.returncode == 0, sim_err
     rec_out, rec_err = rec.communicate(timeout=60)
@@ -143,8 +160,8 @@ def test_a_sim_run_is_recorded_and_reads_back(himha, tmp_path):
     check_imu(imu)
 
 
-def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(himha, tmp_path):
-    sim, rec, out = start(himha, tmp_path, 6.0)
+def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(himha, tmp_path, children):
+    sim, rec, out = start(himha, tmp_path, 6.0, children)
     deadline = time.monotonic() + 30
     while not list(out.glob("*.mcap")) and time.monotonic() < deadline:
         time.sleep(0.05)
