@@ -15,6 +15,7 @@ import struct
 import subprocess
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import pytest
@@ -37,8 +38,12 @@ REQUEST_KEY = "quadruped/docking/request"
 TILT_PITCH_DEG = 15.0  # config/stub.toml's stand
 
 
-def free_port(kind=socket.SOCK_STREAM):
-    with socket.socket(socket.AF_INET, kind) as s:
+def free_port():
+    """A loopback TCP port for the link's zenoh listener. `himha sim` does not tell which port a
+    `:0` listener got, so the port is picked here and released: a race only if another process
+    binds this very port in the moment between, and the kernel hands ephemeral ports out in turn,
+    not this one again at once."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
@@ -64,14 +69,13 @@ class Sim:
     def __init__(self, himha_bin, tmp_path, *, publish_always, status_format):
         self.bin = himha_bin
         self.zenoh_port = free_port()
-        self.instance = f"pyuav-{os.getpid()}-{free_port()}"
-        plant = free_port(socket.SOCK_DGRAM)
+        self.instance = f"pyuav-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         model = REPO_ROOT / "policies" / "himha_test.onnx"
         cfg = tmp_path / "sim.toml"
         cfg.write_text(
             f"""
 [robot]
-address = "127.0.0.1:{plant}"
+address = "127.0.0.1:0"
 bind = "127.0.0.1:0"
 [policy]
 model = "{model}"
@@ -121,15 +125,19 @@ tilt_pitch_deg = {TILT_PITCH_DEG}
         pytest.fail(f"timed out waiting for {what}; last state: {self.state()}")
 
     def stop(self):
-        """SIGINT, then the printed summary (it ends with the link report)."""
+        """SIGINT, then the printed summary (it ends with the link report). Past 30 s it is
+        killed and the test fails with what it printed."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
         try:
-            out, err = self.proc.communicate(timeout=30)
+            return self.proc.communicate(timeout=30)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            out, err = self.proc.communicate()
-        return out, err
+            out, err = self.proc.communicate(timeout=10)
+            pytest.fail(f"himha sim did not stop within 30 s of SIGINT (killed):\n{out}\n{err}")
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
 
 
 @pytest.fixture
@@ -142,8 +150,10 @@ def sim_factory(himha_bin, tmp_path):
         return s
 
     yield make
+    # Each is stopped even when the test failed; one that will not stop is killed.
     for s in sims:
-        s.stop()
+        if s.proc.returncode is None:
+            s.stop()
 
 
 class Uav:
@@ -298,7 +308,7 @@ def test_a_ros2_bool_docks_the_robot_and_the_status_is_a_ros2_string(sim_factory
                 uav.put_bool(True)
                 time.sleep(0.1)
 
-        t = threading.Thread(target=refresh)
+        t = threading.Thread(target=refresh, daemon=True)
         t.start()
         try:
             s = sim.wait_state(
@@ -313,7 +323,8 @@ def test_a_ros2_bool_docks_the_robot_and_the_status_is_a_ros2_string(sim_factory
             assert st["docking"] is True and st["mode"] == "Docking"
         finally:
             stop.set()
-            t.join()
+            t.join(timeout=5)
+            assert not t.is_alive(), "the refresher is still in a put 5 s after its stop"
 
         uav.put_bool(False)
         sim.wait_state("Locomotion again", lambda s: s["mode"] == "Locomotion", timeout=5)
