@@ -2,14 +2,18 @@
 //! beside it, and a separate zenoh peer on loopback playing the UAV. No multicast; every test
 //! has its own ports and IPC instance, so they run in parallel with the rest of `cargo test`.
 
-use std::net::TcpListener;
+mod common;
+
+use std::fmt::Write as _;
+use std::net::{TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
+use std::sync::{Arc, Mutex, Once};
 use std::time::{Duration, Instant};
 
+use common::{Proc, SERVICE_TEST_BOUND, ServiceThread, bound, doing, join_within};
+use common::{output_within, test_name};
 use himha::config::Config;
 use himha::control::Mode;
 use himha::control::service::{RunSummary, ServiceError, ServiceOptions, run_service};
@@ -19,7 +23,7 @@ use himha::link::calm::CalmParams;
 use himha::link::cdr::{self, Imu, TwistStamped};
 use himha::link::status::DockingStatus;
 use himha::link::uav::{self, DockPlan, UavOptions};
-use himha::link::{LinkReport, parse_attachment};
+use himha::link::{LinkError, LinkReport, parse_attachment};
 use himha::plant::PlantHandle;
 use iceoryx2::prelude::{Node, ipc};
 use zenoh::Wait;
@@ -29,6 +33,15 @@ const REQUEST_KEY: &str = "quadruped/docking/request";
 const IMU_KEY: &str = "quadruped/imu";
 const VELOCITY_KEY: &str = "quadruped/velocity";
 const STATUS_KEY: &str = "quadruped/docking/status";
+
+/// How long opening or closing a zenoh session on loopback may take on a loaded machine.
+const ZENOH_TIMEOUT: Duration = Duration::from_secs(15);
+/// How long the link (and a refresher) may take to end once its stop flag is set.
+const STOP_TIMEOUT: Duration = Duration::from_secs(5);
+/// How long the service may take to end once its stop flag is set (it ends in damping).
+const SERVICE_STOP_TIMEOUT: Duration = Duration::from_secs(10);
+/// A command-line process that runs for a few seconds (`himha uav --duration 3`).
+const CLI_TIMEOUT: Duration = Duration::from_secs(30);
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -43,7 +56,10 @@ fn unique_instance() -> String {
     )
 }
 
-/// A free loopback TCP port (bound once, then released for zenoh).
+/// A loopback TCP port for a zenoh listener. The link does not report which port a `:0`
+/// listener got, so one is picked here (bound once, then released): another process would have
+/// to bind this very port in the moment between, and the kernel hands ephemeral ports out in
+/// turn, not the same one again at once. The listeners that bind it retry on another port.
 fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0")
         .unwrap()
@@ -52,8 +68,31 @@ fn free_port() -> u16 {
         .port()
 }
 
+/// How many ports a listener tries before the test gives up.
+const PORT_TRIES: usize = 5;
+
+/// `f()` on a thread of its own, waited for at most `timeout`: a zenoh call that may block
+/// (opening, closing a session) cannot hold the test. Past the bound the test fails with `what`.
+fn within<T: Send + 'static>(
+    timeout: Duration,
+    what: &str,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> T {
+    doing(&test_name(), what);
+    join_within(std::thread::spawn(f), timeout, what, String::new)
+}
+
+fn open_session(cfg: zenoh::Config, what: &str) -> zenoh::Result<zenoh::Session> {
+    within(ZENOH_TIMEOUT, what, move || zenoh::open(cfg).wait())
+}
+
+fn close_session(session: zenoh::Session, what: &str) {
+    within(ZENOH_TIMEOUT, what, move || session.close().wait()).unwrap();
+}
+
 /// config/stub.toml on loopback, with a quick stand, a short lease and a loop that tolerates
-/// a busy test machine (the supervisor is not what these tests are about).
+/// a busy test machine (the supervisor is not what these tests are about). The link listens on
+/// `listen`; [`Link::listen`] replaces it with a free port.
 fn test_config(listen: &str) -> Config {
     let mut cfg = Config::load(&repo().join("config/stub.toml")).unwrap();
     cfg.ipc.instance = unique_instance();
@@ -71,10 +110,10 @@ fn test_config(listen: &str) -> Config {
     cfg
 }
 
-/// `run_service` on its own thread against a stub plant.
+/// `run_service` on its own thread against a stub plant; a test that fails stops it (the
+/// thread's stop flag is set when it is dropped).
 struct Service {
-    stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<Result<RunSummary, ServiceError>>>,
+    thread: Option<ServiceThread<Result<RunSummary, ServiceError>>>,
     plant: Option<PlantHandle>,
 }
 
@@ -89,9 +128,9 @@ impl Service {
             duration: Some(Duration::from_secs(180)),
             stop: Arc::clone(&stop),
         };
-        let thread = std::thread::spawn(move || run_service(&cfg, opts));
+        let what = format!("the service {}", cfg.ipc.instance);
+        let thread = ServiceThread::spawn(what, stop, move || run_service(&cfg, opts));
         Service {
-            stop,
             thread: Some(thread),
             plant: Some(plant),
         }
@@ -102,57 +141,73 @@ impl Service {
     }
 
     fn stop(mut self) -> RunSummary {
-        self.stop.store(true, Ordering::Relaxed);
-        let s = self.thread.take().unwrap().join().unwrap().unwrap();
+        doing(&test_name(), "the service to stop");
+        let s = self
+            .thread
+            .take()
+            .unwrap()
+            .stop(SERVICE_STOP_TIMEOUT)
+            .unwrap();
         self.plant.take().unwrap().stop();
         s
     }
 }
 
-impl Drop for Service {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
-/// The link thread and its stop flag.
+/// The link thread and its stop flag; dropping it (a failed test) sets the flag.
 struct Link {
-    stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<LinkReport>>,
+    thread: ServiceThread<LinkReport>,
 }
 
 impl Link {
+    /// Starts the link as `cfg` says (an endpoint the test chose, or a client's `connect`).
     fn start(cfg: &Config) -> Link {
-        let stop = Arc::new(AtomicBool::new(false));
-        let thread = himha::link::spawn(&cfg.link, &cfg.ipc.instance, Arc::clone(&stop)).unwrap();
-        Link {
-            stop,
-            thread: Some(thread),
-        }
+        Link::try_start(cfg).unwrap_or_else(|e| panic!("the link: {e}"))
     }
 
-    fn stop(mut self) -> LinkReport {
-        self.stop.store(true, Ordering::Relaxed);
-        let t0 = Instant::now();
-        let r = self.thread.take().unwrap().join().unwrap();
-        assert!(
-            t0.elapsed() < Duration::from_secs(5),
-            "link took long to stop"
+    fn try_start(cfg: &Config) -> Result<Link, LinkError> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let (link_cfg, instance, flag) = (cfg.link.clone(), cfg.ipc.instance.clone(), stop.clone());
+        // In peer mode `spawn` opens the zenoh session before it returns.
+        let handle = within(ZENOH_TIMEOUT, "the link to open its session", move || {
+            himha::link::spawn(&link_cfg, &instance, flag)
+        })?;
+        let thread = ServiceThread::spawn(
+            "the UAV link thread (its stop flag is set: it takes long to stop)",
+            stop,
+            move || match handle.join() {
+                Ok(r) => r,
+                Err(p) => std::panic::resume_unwind(p),
+            },
         );
+        Ok(Link { thread })
+    }
+
+    /// Starts the link listening on a free loopback port with `scheme` (tcp, tls), another port
+    /// if that one was taken in the meantime; `cfg`'s listen endpoint says which it got.
+    fn listen(cfg: &mut Config, scheme: &str) -> Link {
+        for attempt in 1..=PORT_TRIES {
+            cfg.link.listen = vec![format!("{scheme}/127.0.0.1:{}", free_port())];
+            match Link::try_start(cfg) {
+                Ok(link) => return link,
+                Err(LinkError::Open(e)) if attempt < PORT_TRIES => {
+                    eprintln!(
+                        "the link could not listen on {:?} ({e}); another port",
+                        cfg.link.listen
+                    )
+                }
+                Err(e) => panic!("the link on {:?}: {e}", cfg.link.listen),
+            }
+        }
+        unreachable!()
+    }
+
+    /// Stops the link: it must end within [`STOP_TIMEOUT`] of its stop flag, else the test
+    /// fails saying it took long to stop.
+    fn stop(self) -> LinkReport {
+        doing(&test_name(), "the link to stop");
+        let r = self.thread.stop(STOP_TIMEOUT);
         println!("{r}");
         r
-    }
-}
-
-impl Drop for Link {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
     }
 }
 
@@ -339,14 +394,19 @@ struct Uav {
 }
 
 fn peer_config(endpoint: &str, tls_file: Option<&Path>) -> zenoh::Config {
+    loopback_peer(&[], &[endpoint], tls_file)
+}
+
+/// A zenoh peer on the given endpoints only (no scouting), with `tls_file`'s settings if any.
+fn loopback_peer(listen: &[&str], connect: &[&str], tls_file: Option<&Path>) -> zenoh::Config {
     let mut c = match tls_file {
         Some(f) => zenoh::Config::from_file(f).unwrap(),
         None => zenoh::Config::default(),
     };
     c.insert_json5("mode", r#""peer""#).unwrap();
-    c.insert_json5("listen/endpoints", "[]").unwrap();
-    c.insert_json5("connect/endpoints", &format!(r#"["{endpoint}"]"#))
-        .unwrap();
+    let list = |e: &[&str]| serde_json::to_string(e).unwrap();
+    c.insert_json5("listen/endpoints", &list(listen)).unwrap();
+    c.insert_json5("connect/endpoints", &list(connect)).unwrap();
     c.insert_json5("scouting/multicast/enabled", "false")
         .unwrap();
     c.insert_json5("scouting/gossip/enabled", "false").unwrap();
@@ -355,7 +415,8 @@ fn peer_config(endpoint: &str, tls_file: Option<&Path>) -> zenoh::Config {
 
 impl Uav {
     fn connect(endpoint: &str, tls_file: Option<&Path>) -> Uav {
-        let session = zenoh::open(peer_config(endpoint, tls_file)).wait().unwrap();
+        let session = open_session(peer_config(endpoint, tls_file), "the UAV's session to open")
+            .unwrap_or_else(|e| panic!("the UAV's session to {endpoint}: {e}"));
         let (imu, velocity, status) = (Inbox::default(), Inbox::default(), Inbox::default());
         let mut subs = Vec::new();
         for (key, inbox) in [
@@ -396,14 +457,14 @@ impl Uav {
             .unwrap();
     }
 
-    /// Refreshes "docking on" every 100 ms until the returned flag is cleared.
-    fn keep_docking(&self) -> (Arc<AtomicBool>, JoinHandle<u64>) {
-        let on = Arc::new(AtomicBool::new(true));
-        let flag = Arc::clone(&on);
+    /// Refreshes "docking on" every 100 ms until stopped; its result is how many it sent.
+    fn keep_docking(&self) -> ServiceThread<u64> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = Arc::clone(&stop);
         let session = self.session.clone();
-        let t = std::thread::spawn(move || {
+        ServiceThread::spawn("the UAV's docking refresher", stop, move || {
             let mut n = 0;
-            while flag.load(Ordering::Relaxed) {
+            while !flag.load(Ordering::Relaxed) {
                 session
                     .put(REQUEST_KEY, cdr::encode_bool(true))
                     .congestion_control(CongestionControl::Block)
@@ -413,32 +474,29 @@ impl Uav {
                 std::thread::sleep(Duration::from_millis(100));
             }
             n
-        });
-        (on, t)
+        })
+    }
+
+    /// The peers this UAV's session is connected to.
+    fn peers(&self) -> Vec<zenoh::session::ZenohId> {
+        self.session.info().peers_zid().wait().collect()
     }
 
     fn close(self) {
         drop(self._subs);
-        // Bounded: closing must not hang the test.
-        let (tx, rx) = std::sync::mpsc::channel();
-        let s = self.session;
-        std::thread::spawn(move || {
-            let _ = s.close().wait();
-            let _ = tx.send(());
-        });
-        let _ = rx.recv_timeout(Duration::from_secs(3));
+        close_session(self.session, "the UAV's session to close");
     }
 }
 
 #[test]
 fn docking_over_zenoh_streams_at_rate_and_the_lease_holds_the_posture() {
-    let port = free_port();
-    let cfg = test_config(&format!("tcp/127.0.0.1:{port}"));
+    let _bound = bound(SERVICE_TEST_BOUND);
+    let mut cfg = test_config("tcp/127.0.0.1:0");
     // The link first: it waits for the service.
-    let link = Link::start(&cfg);
+    let link = Link::listen(&mut cfg, "tcp");
     let service = Service::start(&cfg);
     let mut obs = Observer::connect(&cfg.ipc.instance);
-    let uav = Uav::connect(&format!("tcp/127.0.0.1:{port}"), None);
+    let uav = Uav::connect(&cfg.link.listen[0], None);
 
     obs.stand_and_walk(0.2);
     let s = obs.wait("a policy step without D", Duration::from_secs(2), |s| {
@@ -455,7 +513,7 @@ fn docking_over_zenoh_streams_at_rate_and_the_lease_holds_the_posture() {
     assert_eq!(uav.imu.count_between(t0, Instant::now()), 0);
 
     // Docking on, refreshed like a UAV does.
-    let (refreshing, refresher) = uav.keep_docking();
+    let refresher = uav.keep_docking();
     let s = obs.wait("Docking with D = 1", Duration::from_secs(3), |s| {
         s.mode == Mode::Docking as u8 && s.docking == 1 && policy_d(s) == 1.0
     });
@@ -515,8 +573,7 @@ fn docking_over_zenoh_streams_at_rate_and_the_lease_holds_the_posture() {
     assert_eq!(tw.frame_id, cfg.link.frame_id);
 
     // The UAV goes silent: the lease runs out, the robot stays docked, level, and still.
-    refreshing.store(false, Ordering::Relaxed);
-    let sent = refresher.join().unwrap();
+    let sent = refresher.stop(STOP_TIMEOUT);
     let s = obs.wait("lease expiry", Duration::from_secs(3), |s| {
         s.lease_expired == 1
     });
@@ -571,12 +628,12 @@ fn docking_over_zenoh_streams_at_rate_and_the_lease_holds_the_posture() {
 
 #[test]
 fn malformed_and_oversized_requests_are_counted_and_dropped() {
-    let port = free_port();
-    let mut cfg = test_config(&format!("tcp/127.0.0.1:{port}"));
+    let _bound = bound(SERVICE_TEST_BOUND);
+    let mut cfg = test_config("tcp/127.0.0.1:0");
     cfg.link.status_idle_rate_hz = 20.0;
     // No service at all: the link must cope alone.
-    let link = Link::start(&cfg);
-    let uav = Uav::connect(&format!("tcp/127.0.0.1:{port}"), None);
+    let link = Link::listen(&mut cfg, "tcp");
+    let uav = Uav::connect(&cfg.link.listen[0], None);
     uav.status
         .wait_status("the link", Duration::from_secs(5), |s| {
             !s.service && s.mode == "unknown"
@@ -621,10 +678,10 @@ fn malformed_and_oversized_requests_are_counted_and_dropped() {
 
 #[test]
 fn the_link_waits_for_the_service_and_survives_its_restart() {
-    let port = free_port();
-    let cfg = test_config(&format!("tcp/127.0.0.1:{port}"));
-    let link = Link::start(&cfg);
-    let uav = Uav::connect(&format!("tcp/127.0.0.1:{port}"), None);
+    let _bound = bound(SERVICE_TEST_BOUND);
+    let mut cfg = test_config("tcp/127.0.0.1:0");
+    let link = Link::listen(&mut cfg, "tcp");
+    let uav = Uav::connect(&cfg.link.listen[0], None);
     uav.status
         .wait_status("no service", Duration::from_secs(5), |s| !s.service);
 
@@ -650,12 +707,11 @@ fn the_link_waits_for_the_service_and_survives_its_restart() {
     uav.status
         .wait_status("service back", Duration::from_secs(20), |s| s.service);
     obs.stand_and_walk(0.0);
-    let (refreshing, refresher) = uav.keep_docking();
+    let refresher = uav.keep_docking();
     obs.wait("Docking after the restart", Duration::from_secs(3), |s| {
         s.mode == Mode::Docking as u8
     });
-    refreshing.store(false, Ordering::Relaxed);
-    refresher.join().unwrap();
+    refresher.stop(STOP_TIMEOUT);
     uav.request(cdr::encode_bool(false));
     obs.wait("Locomotion", Duration::from_secs(2), |s| {
         s.mode == Mode::Locomotion as u8
@@ -670,142 +726,382 @@ fn the_link_waits_for_the_service_and_survives_its_restart() {
     uav.close();
 }
 
+/// A new P-256 key, unencrypted.
+const EC_KEY: &[&str] = &[
+    "-newkey",
+    "ec",
+    "-pkeyopt",
+    "ec_paramgen_curve:prime256v1",
+    "-nodes",
+];
+
+/// Runs openssl in `dir`, bounded; a failure shows what it printed.
+fn openssl(dir: &Path, args: &[&str]) {
+    let out = output_within(
+        Command::new("openssl").args(args).current_dir(dir),
+        Duration::from_secs(30),
+    );
+    assert!(
+        out.status.success(),
+        "openssl {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 /// A throwaway CA and certificates (IP SAN 127.0.0.1) made with openssl in a temp dir.
 fn make_pki(dir: &Path, ca: &str, names: &[&str]) {
-    let run = |args: &[&str]| {
-        let out = Command::new("openssl")
-            .args(args)
-            .current_dir(dir)
-            .output()
-            .expect("openssl is installed");
-        assert!(
-            out.status.success(),
-            "openssl {args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-    };
     let (ca_key, ca_pem) = (format!("{ca}.key"), format!("{ca}.pem"));
-    run(&[
-        "req",
-        "-x509",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:prime256v1",
-        "-nodes",
-        "-keyout",
-        &ca_key,
-        "-out",
-        &ca_pem,
-        "-days",
-        "2",
-        "-subj",
-        &format!("/CN={ca}"),
-        "-addext",
-        "basicConstraints=critical,CA:TRUE",
-        "-addext",
-        "keyUsage=critical,keyCertSign,cRLSign",
-    ]);
-    std::fs::write(
-        dir.join("leaf.ext"),
-        "basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\n\
-         extendedKeyUsage=serverAuth,clientAuth\nsubjectAltName=IP:127.0.0.1\n",
-    )
-    .unwrap();
+    openssl(
+        dir,
+        &[
+            &["req", "-x509"][..],
+            EC_KEY,
+            &[
+                "-keyout",
+                &ca_key,
+                "-out",
+                &ca_pem,
+                "-days",
+                "2",
+                "-subj",
+                &format!("/CN={ca}"),
+                "-addext",
+                "basicConstraints=critical,CA:TRUE",
+                "-addext",
+                "keyUsage=critical,keyCertSign,cRLSign",
+            ],
+        ]
+        .concat(),
+    );
     for n in names {
-        let (key, csr, pem) = (format!("{n}.key"), format!("{n}.csr"), format!("{n}.pem"));
-        run(&[
-            "req",
-            "-newkey",
-            "ec",
-            "-pkeyopt",
-            "ec_paramgen_curve:prime256v1",
-            "-nodes",
-            "-keyout",
-            &key,
-            "-out",
-            &csr,
-            "-subj",
-            &format!("/CN={n}"),
-        ]);
-        run(&[
-            "x509",
-            "-req",
-            "-in",
-            &csr,
-            "-CA",
-            &ca_pem,
-            "-CAkey",
-            &ca_key,
-            "-CAcreateserial",
-            "-out",
-            &pem,
-            "-days",
-            "2",
-            "-extfile",
-            "leaf.ext",
-        ]);
+        leaf(dir, ca, n, n, "IP:127.0.0.1", false);
     }
 }
 
-/// An example file from config/, with its /etc/himha/tls/ paths pointed at `dir`.
-fn example(name: &str, dir: &Path, replace: &[(&str, &str)]) -> PathBuf {
+/// A certificate `file`.pem (and key) for common name `cn`, signed by `ca`, with subject
+/// alternative names `san`; `expired` makes it valid for one day in January 2020 only.
+fn leaf(dir: &Path, ca: &str, file: &str, cn: &str, san: &str, expired: bool) {
+    let (ca_key, ca_pem) = (format!("{ca}.key"), format!("{ca}.pem"));
+    let (key, csr, pem, ext) = (
+        format!("{file}.key"),
+        format!("{file}.csr"),
+        format!("{file}.pem"),
+        format!("{file}.ext"),
+    );
+    std::fs::write(
+        dir.join(&ext),
+        format!(
+            "basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\n\
+             extendedKeyUsage=serverAuth,clientAuth\nsubjectAltName={san}\n"
+        ),
+    )
+    .unwrap();
+    openssl(
+        dir,
+        &[
+            &["req"][..],
+            EC_KEY,
+            &["-keyout", &key, "-out", &csr, "-subj", &format!("/CN={cn}")],
+        ]
+        .concat(),
+    );
+    if !expired {
+        openssl(
+            dir,
+            &[
+                "x509",
+                "-req",
+                "-in",
+                &csr,
+                "-CA",
+                &ca_pem,
+                "-CAkey",
+                &ca_key,
+                "-CAcreateserial",
+                "-out",
+                &pem,
+                "-days",
+                "2",
+                "-extfile",
+                &ext,
+            ],
+        );
+        return;
+    }
+    // OpenSSL 3.0's x509 cannot set a start date; its `ca` command can (it wants a database).
+    let db = format!("{file}.db");
+    std::fs::write(dir.join(&db), "").unwrap();
+    std::fs::write(
+        dir.join(format!("{file}.cnf")),
+        format!(
+            "[ca]\ndefault_ca = test\n[test]\ndatabase = {db}\nnew_certs_dir = .\n\
+             serial = {file}.srl\ndefault_md = sha256\npolicy = any\n\
+             [any]\ncommonName = supplied\n"
+        ),
+    )
+    .unwrap();
+    std::fs::write(dir.join(format!("{file}.srl")), "01\n").unwrap();
+    openssl(
+        dir,
+        &[
+            "ca",
+            "-batch",
+            "-notext",
+            "-config",
+            &format!("{file}.cnf"),
+            "-cert",
+            &ca_pem,
+            "-keyfile",
+            &ca_key,
+            "-in",
+            &csr,
+            "-out",
+            &pem,
+            "-startdate",
+            "20200101000000Z",
+            "-enddate",
+            "20200102000000Z",
+            "-extfile",
+            &ext,
+        ],
+    );
+}
+
+/// An example file from config/, with its /etc/himha/tls/ paths pointed at `dir` and the
+/// `replace` pairs applied, written to `dir`/`out`.
+fn example_as(name: &str, dir: &Path, replace: &[(&str, &str)], out: &str) -> PathBuf {
     let mut text = std::fs::read_to_string(repo().join("config").join(name)).unwrap();
     text = text.replace("/etc/himha/tls/", &format!("{}/", dir.display()));
     for (a, b) in replace {
+        assert!(text.contains(a), "{name} has no {a:?}");
         text = text.replace(a, b);
     }
-    let out = dir.join(name.trim_end_matches(".example"));
+    let out = dir.join(out);
     std::fs::write(&out, text).unwrap();
     out
 }
 
+/// The UAV's side of the pairing (config/zenoh-uav-mtls.json5.example) with certificate
+/// `cert` (its .pem and .key) and root `ca`, plus `replace`.
+fn uav_file(dir: &Path, cert: &str, ca: &str, replace: &[(&str, &str)]) -> PathBuf {
+    let (pem, key) = (format!("/{cert}.pem"), format!("/{cert}.key"));
+    let ca_pem = format!("/{ca}.pem");
+    let mut all = vec![
+        ("/uav1.pem", pem.as_str()),
+        ("/uav1.key", key.as_str()),
+        ("/ca.pem", ca_pem.as_str()),
+    ];
+    all.extend_from_slice(replace);
+    static N: AtomicUsize = AtomicUsize::new(0);
+    let out = format!("uav-{cert}-{}.json5", N.fetch_add(1, Ordering::Relaxed));
+    example_as("zenoh-uav-mtls.json5.example", dir, &all, &out)
+}
+
+/// What zenoh logged in this process, for the tests that check why a peer was refused: the
+/// link's TLS accepts and refusals, its access control's decisions, a peer's failed connect.
+static ZENOH_LOG: Mutex<Vec<String>> = Mutex::new(Vec::new());
+
+struct ZenohLog;
+
+impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for ZenohLog {
+    fn on_event(&self, e: &tracing::Event<'_>, _: tracing_subscriber::layer::Context<'_, S>) {
+        struct Text(String);
+        impl tracing::field::Visit for Text {
+            fn record_debug(&mut self, f: &tracing::field::Field, v: &dyn std::fmt::Debug) {
+                if f.name() == "message" {
+                    let _ = write!(self.0, "{v:?}");
+                } else {
+                    let _ = write!(self.0, " {}={v:?}", f.name());
+                }
+            }
+        }
+        let mut text = Text(String::new());
+        e.record(&mut text);
+        let m = e.metadata();
+        let line = format!("{} {}: {}", m.level(), m.target(), text.0);
+        ZENOH_LOG.lock().unwrap().push(line);
+    }
+}
+
+/// Starts keeping [`ZENOH_LOG`] (once per test binary).
+fn keep_zenoh_log() {
+    use tracing::Level;
+    use tracing_subscriber::layer::SubscriberExt;
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        let only = tracing_subscriber::filter::Targets::new()
+            .with_target("zenoh_link_tls", Level::DEBUG)
+            .with_target(
+                "zenoh::net::routing::interceptor::access_control",
+                Level::TRACE,
+            )
+            .with_target("zenoh::net::runtime::orchestrator", Level::WARN);
+        let subscriber = tracing_subscriber::registry()
+            .with(tracing_subscriber::Layer::with_filter(ZenohLog, only));
+        tracing::subscriber::set_global_default(subscriber).expect("the only subscriber");
+    });
+}
+
+/// The lines of [`ZENOH_LOG`] that contain every one of `parts`.
+fn logged(parts: &[&str]) -> Vec<String> {
+    ZENOH_LOG
+        .lock()
+        .unwrap()
+        .iter()
+        .filter(|l| parts.iter().all(|p| l.contains(p)))
+        .cloned()
+        .collect()
+}
+
+/// Waits (bounded) for a line of [`ZENOH_LOG`] with every one of `parts`; returns it.
+fn wait_logged(what: &str, timeout: Duration, parts: &[&str]) -> String {
+    doing(&test_name(), what);
+    let t0 = Instant::now();
+    loop {
+        if let Some(l) = logged(parts).pop() {
+            return l;
+        }
+        if t0.elapsed() > timeout {
+            // Newest first, without the routine "is authorized" decisions.
+            let tail: Vec<String> = ZENOH_LOG
+                .lock()
+                .unwrap()
+                .iter()
+                .rev()
+                .filter(|l| !l.contains(" is authorized "))
+                .take(30)
+                .cloned()
+                .collect();
+            panic!(
+                "no zenoh log line with {parts:?} ({what}) in {timeout:?}; the last ones, newest first: {tail:#?}"
+            );
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Whether a publisher on `key` in `u`'s session sees a subscriber for it (the other side's
+/// declaration came through), waiting up to `timeout` for it to.
+fn sees_subscriber(u: &Uav, key: &'static str, timeout: Duration) -> bool {
+    let p = u.session.declare_publisher(key).wait().unwrap();
+    let t0 = Instant::now();
+    loop {
+        if p.matching_status().wait().unwrap().matching() {
+            return true;
+        }
+        if t0.elapsed() > timeout {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 #[test]
 fn only_the_paired_uav_may_request_docking_over_mutual_tls() {
+    let _bound = bound(SERVICE_TEST_BOUND);
+    keep_zenoh_log();
     let dir = tempfile::tempdir().unwrap();
     make_pki(dir.path(), "ca", &["robot", "uav1", "monitor", "rogue"]);
     make_pki(dir.path(), "other-ca", &["stranger"]);
-    let port = free_port();
-    let endpoint = format!("tls/127.0.0.1:{port}");
-    let mut cfg = test_config(&endpoint);
-    cfg.link.zenoh_config = Some(example("zenoh-mtls.json5.example", dir.path(), &[]));
+    let mut cfg = test_config("tls/127.0.0.1:0");
+    cfg.link.zenoh_config = Some(example_as(
+        "zenoh-mtls.json5.example",
+        dir.path(),
+        &[],
+        "zenoh-mtls.json5",
+    ));
     cfg.link.status_idle_rate_hz = 10.0;
-    let link = Link::start(&cfg);
+    let link = Link::listen(&mut cfg, "tls");
+    let endpoint = cfg.link.listen[0].clone();
+    let port = endpoint.rsplit(':').next().unwrap().to_owned();
     let service = Service::start(&cfg);
     let mut obs = Observer::connect(&cfg.ipc.instance);
     obs.stand_and_walk(0.0);
 
-    let uav_file = |cn: &str, ca: &str| {
-        let f = example(
-            "zenoh-uav-mtls.json5.example",
-            dir.path(),
-            &[
-                ("uav1.", &format!("{cn}.")),
-                ("ca.pem", &format!("{ca}.pem")),
-            ],
-        );
-        let renamed = dir.path().join(format!("uav-{cn}.json5"));
-        std::fs::rename(f, &renamed).unwrap();
-        renamed
-    };
     // A plain tcp peer cannot even connect to a tls/ endpoint; a certificate from another CA
-    // fails the handshake; a listed read-only peer sees the state but may not ask; an unlisted
-    // one gets nothing through.
+    // (its holder trusts the robot's) fails the handshake; a listed read-only peer sees the
+    // state but may not ask; an unlisted one gets nothing through.
     let plain = Uav::connect(&format!("tcp/127.0.0.1:{port}"), None);
-    let stranger = Uav::connect(&endpoint, Some(&uav_file("stranger", "other-ca")));
-    let monitor = Uav::connect(&endpoint, Some(&uav_file("monitor", "ca")));
-    let rogue = Uav::connect(&endpoint, Some(&uav_file("rogue", "ca")));
+    let stranger = Uav::connect(
+        &endpoint,
+        Some(&uav_file(dir.path(), "stranger", "ca", &[])),
+    );
+    let monitor = Uav::connect(&endpoint, Some(&uav_file(dir.path(), "monitor", "ca", &[])));
+    let rogue = Uav::connect(&endpoint, Some(&uav_file(dir.path(), "rogue", "ca", &[])));
     monitor
         .status
         .wait_status("the monitor sees the robot", Duration::from_secs(5), |s| {
             s.service && s.mode == "Locomotion"
         });
+    // The rogue is connected: its TLS handshake with the link went through (the link accepted
+    // its certificate, common name "rogue"), it has a zenoh session with the link, and the
+    // link's access control found no subject for it, so its default, deny, covers everything.
+    wait_logged(
+        "the link to accept the rogue's TLS connection",
+        Duration::from_secs(5),
+        &["Accepted TLS connection", "Common Name: rogue."],
+    );
+    let rogue_zid = rogue.session.zid().to_string();
+    let link_peers = rogue.peers();
+    assert_eq!(
+        link_peers.len(),
+        1,
+        "the rogue's session is connected to the link"
+    );
+    wait_logged(
+        "the link's access control to classify the rogue",
+        Duration::from_secs(5),
+        &[
+            &rogue_zid,
+            "did not match any configured ACL subject",
+            "Deny",
+        ],
+    );
+    // Its own declarations are refused at the link (its subscriber for the status) ...
+    wait_logged(
+        "the link's access control to refuse the rogue's subscriber",
+        Duration::from_secs(5),
+        &[
+            &rogue_zid,
+            "is unauthorized to Declare Subscriber (ingress) on quadruped/docking/status",
+        ],
+    );
+    // ... and the link's are withheld from it: zenoh sends a put only towards a subscriber it
+    // knows of, so the rogue's requests never leave it, while the monitor (listed, declarations
+    // allowed) sees the request subscriber and its puts reach the link (refused below).
+    assert!(
+        sees_subscriber(&monitor, REQUEST_KEY, Duration::from_secs(5)),
+        "the monitor sees the link's request subscriber"
+    );
+    assert!(
+        !sees_subscriber(&rogue, REQUEST_KEY, Duration::from_millis(500)),
+        "the rogue sees the link's request subscriber"
+    );
+    // Neither the plain peer nor the stranger has a session.
+    assert!(plain.peers().is_empty(), "the plain tcp peer connected");
+    assert!(stranger.peers().is_empty(), "the stranger connected");
+    wait_logged(
+        "the link to refuse the stranger's certificate",
+        Duration::from_secs(5),
+        &["zenoh_link_tls", "invalid peer certificate: UnknownIssuer"],
+    );
     for _ in 0..10 {
         for u in [&plain, &stranger, &monitor, &rogue] {
             u.request(cdr::encode_bool(true));
         }
         std::thread::sleep(Duration::from_millis(50));
     }
+    // The monitor's requests reach the link and its access control refuses them: a put, from
+    // the monitor's session, on the request key.
+    let monitor_zid = monitor.session.zid().to_string();
+    wait_logged(
+        "the link's access control to deny the monitor's request",
+        Duration::from_secs(5),
+        &[
+            &monitor_zid,
+            "is unauthorized to Put (ingress) on quadruped/docking/request",
+        ],
+    );
     std::thread::sleep(Duration::from_millis(500));
     let s = obs.latest().unwrap();
     assert_eq!(s.mode, Mode::Locomotion as u8, "{}", describe(&s));
@@ -820,8 +1116,8 @@ fn only_the_paired_uav_may_request_docking_over_mutual_tls() {
     }
 
     // The paired UAV is let through.
-    let uav = Uav::connect(&endpoint, Some(&uav_file("uav1", "ca")));
-    let (refreshing, refresher) = uav.keep_docking();
+    let uav = Uav::connect(&endpoint, Some(&uav_file(dir.path(), "uav1", "ca", &[])));
+    let refresher = uav.keep_docking();
     obs.wait("Docking for the paired UAV", Duration::from_secs(5), |s| {
         s.mode == Mode::Docking as u8 && policy_d(s) == 1.0
     });
@@ -831,8 +1127,7 @@ fn only_the_paired_uav_may_request_docking_over_mutual_tls() {
         std::thread::sleep(Duration::from_millis(10));
     }
     assert!(monitor.imu.count() > 0, "the monitor may read the IMU");
-    refreshing.store(false, Ordering::Relaxed);
-    let sent = refresher.join().unwrap();
+    let sent = refresher.stop(STOP_TIMEOUT);
     uav.request(cdr::encode_bool(false));
     obs.wait("Locomotion", Duration::from_secs(2), |s| {
         s.mode == Mode::Locomotion as u8
@@ -846,13 +1141,183 @@ fn only_the_paired_uav_may_request_docking_over_mutual_tls() {
     }
 }
 
+/// A UAV's session that must connect now or fail: no retries in the background, so a refused
+/// handshake is `zenoh::open`'s error (with zenoh's reason) instead of a peer that never shows.
+fn connect_once(endpoint: &str, tls_file: &Path) -> zenoh::Result<zenoh::Session> {
+    let mut c = peer_config(endpoint, Some(tls_file));
+    c.insert_json5("connect/timeout_ms", "0").unwrap();
+    c.insert_json5("connect/exit_on_failure", "true").unwrap();
+    open_session(c, &format!("a UAV session with {}", tls_file.display()))
+}
+
+/// The first line of [`ZENOH_LOG`] since `from` with every one of `parts`.
+fn logged_since(from: usize, parts: &[&str]) -> Option<String> {
+    ZENOH_LOG.lock().unwrap()[from..]
+        .iter()
+        .find(|l| parts.iter().all(|p| l.contains(p)))
+        .cloned()
+}
+
+fn log_len() -> usize {
+    ZENOH_LOG.lock().unwrap().len()
+}
+
+#[test]
+fn a_uav_without_a_valid_certificate_or_at_the_wrong_name_never_connects() {
+    let _bound = bound(SERVICE_TEST_BOUND);
+    keep_zenoh_log();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    make_pki(d, "ca", &["robot", "uav1"]);
+    // The paired UAV's name and CA, but out of date; a robot whose certificate names another
+    // host than the one the UAV dials.
+    leaf(d, "ca", "uav1-expired", "uav1", "IP:127.0.0.1", true);
+    leaf(d, "ca", "impostor", "robot", "DNS:robot.invalid", false);
+    let mut cfg = test_config("tls/127.0.0.1:0");
+    cfg.link.zenoh_config = Some(example_as(
+        "zenoh-mtls.json5.example",
+        d,
+        &[],
+        "zenoh-mtls.json5",
+    ));
+    cfg.link.status_idle_rate_hz = 10.0;
+    // The link alone (no service): the handshake is what this test is about.
+    let link = Link::listen(&mut cfg, "tls");
+    let endpoint = cfg.link.listen[0].clone();
+
+    // The paired UAV connects: the setup itself is right.
+    let good = uav_file(d, "uav1", "ca", &[]);
+    let s = connect_once(&endpoint, &good).unwrap_or_else(|e| panic!("uav1: {e}"));
+    assert_eq!(
+        s.info().peers_zid().wait().count(),
+        1,
+        "uav1 has the link as its peer"
+    );
+    close_session(s, "uav1's session to close");
+
+    // Each refused one: `zenoh::open` fails, and the link (this process) says why.
+    let cases: [(&str, PathBuf, &[&str], &[&str]); 2] = [
+        (
+            "no client certificate",
+            uav_file(
+                d,
+                "uav1",
+                "ca",
+                &[
+                    ("enable_mtls: true", "enable_mtls: false"),
+                    ("connect_certificate:", "// connect_certificate:"),
+                    ("connect_private_key:", "// connect_private_key:"),
+                ],
+            ),
+            &["zenoh_link_tls", "peer sent no certificates"],
+            &["CertificateRequired"],
+        ),
+        (
+            "an expired certificate",
+            uav_file(d, "uav1-expired", "ca", &[]),
+            &[
+                "zenoh_link_tls",
+                "certificate expired",
+                "not valid after 1577923200",
+            ],
+            &["CertificateExpired"],
+        ),
+    ];
+    for (what, file, link_says, uav_says) in cases {
+        let from = log_len();
+        let err = match connect_once(&endpoint, &file) {
+            Ok(s) => {
+                let peers = s.info().peers_zid().wait().count();
+                close_session(s, "a session that should not be");
+                panic!("{what}: connected ({peers} peers)");
+            }
+            Err(e) => e.to_string(),
+        };
+        println!("{what}: the UAV's zenoh::open: {err}");
+        for p in uav_says {
+            assert!(err.contains(p), "{what}: {err:?} does not say {p:?}");
+        }
+        let t0 = Instant::now();
+        let line = loop {
+            if let Some(l) = logged_since(from, link_says) {
+                break l;
+            }
+            let lines = ZENOH_LOG.lock().unwrap()[from..].to_vec();
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "{what}: the link never logged {link_says:?}; it logged {lines:#?}"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        };
+        println!("{what}: the link: {line}");
+    }
+
+    // A robot whose certificate (same CA) names robot.invalid, not the 127.0.0.1 the UAV
+    // dials: the UAV refuses it. With the name check off the same UAV connects to it, so the
+    // name is the reason.
+    let mut impostor = None;
+    for attempt in 1..=PORT_TRIES {
+        let ep = format!("tls/127.0.0.1:{}", free_port());
+        let f = example_as(
+            "zenoh-mtls.json5.example",
+            d,
+            &[
+                ("/robot.pem", "/impostor.pem"),
+                ("/robot.key", "/impostor.key"),
+            ],
+            "impostor.json5",
+        );
+        let c = loopback_peer(&[&ep], &[], Some(&f));
+        match open_session(c, "the impostor's session to open") {
+            Ok(s) => {
+                impostor = Some((s, ep));
+                break;
+            }
+            Err(e) if attempt < PORT_TRIES => eprintln!("the impostor on {ep}: {e}; another port"),
+            Err(e) => panic!("the impostor on {ep}: {e}"),
+        }
+    }
+    let (impostor, impostor_ep) = impostor.unwrap();
+    let err = match connect_once(&impostor_ep, &good) {
+        Ok(_) => panic!("uav1 connected to a robot certified for robot.invalid"),
+        Err(e) => e.to_string(),
+    };
+    println!("wrong name: the UAV's zenoh::open: {err}");
+    assert!(
+        err.contains(r#"certificate not valid for name "127.0.0.1""#)
+            && err.contains("robot.invalid"),
+        "wrong name: {err}"
+    );
+    let unchecked = uav_file(
+        d,
+        "uav1",
+        "ca",
+        &[(
+            "verify_name_on_connect: true",
+            "verify_name_on_connect: false",
+        )],
+    );
+    let s = connect_once(&impostor_ep, &unchecked)
+        .unwrap_or_else(|e| panic!("uav1 without the name check: {e}"));
+    assert_eq!(
+        s.info().peers_zid().wait().count(),
+        1,
+        "the unchecked UAV has a peer"
+    );
+    close_session(s, "the unchecked session to close");
+    close_session(impostor, "the impostor's session to close");
+
+    let r = link.stop();
+    assert_eq!(r.requests_received, 0, "{r}");
+}
+
 #[test]
 fn the_uav_tool_checks_the_safety_period_itself() {
-    let port = free_port();
-    let mut cfg = test_config(&format!("tcp/127.0.0.1:{port}"));
+    let _bound = bound(SERVICE_TEST_BOUND);
+    let mut cfg = test_config("tcp/127.0.0.1:0");
     cfg.plant.tilt_pitch_deg = 0.0;
     cfg.plant.tilt_roll_deg = 0.0;
-    let link = Link::start(&cfg);
+    let link = Link::listen(&mut cfg, "tcp");
     let service = Service::start(&cfg);
     let mut obs = Observer::connect(&cfg.ipc.instance);
     obs.stand_and_walk(0.0);
@@ -860,7 +1325,7 @@ fn the_uav_tool_checks_the_safety_period_itself() {
     let opts = |secs: f64| UavOptions {
         mode: "peer".into(),
         listen: Vec::new(),
-        connect: vec![format!("tcp/127.0.0.1:{port}")],
+        connect: cfg.link.listen.clone(),
         zenoh_config: None,
         request_key: REQUEST_KEY.into(),
         imu_key: IMU_KEY.into(),
@@ -922,70 +1387,81 @@ fn the_uav_tool_checks_the_safety_period_itself() {
     service.stop();
 }
 
-/// A child process that is killed if the test fails before it ends.
-struct Child(std::process::Child);
-
-impl Drop for Child {
-    fn drop(&mut self) {
-        if self.0.try_wait().ok().flatten().is_none() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
+/// `himha link` as a process listening on a free loopback port (another port if that one was
+/// taken in the meantime: the process exits at once when it cannot listen). Returns the process
+/// and its endpoint once the port accepts connections.
+fn link_process(instance: &str) -> (Proc, String) {
+    for attempt in 1..=PORT_TRIES {
+        let port = free_port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let mut link = Proc::piped(
+            Command::new(common::BIN)
+                .args(["link", "--config"])
+                .arg(repo().join("config/stub.toml"))
+                .args(["--instance", instance, "--zenoh-listen", &endpoint])
+                .env("HIMHA_LOG", "warn"),
+            format!("himha link --zenoh-listen {endpoint}"),
+        );
+        doing(&test_name(), "himha link to listen");
+        let t0 = Instant::now();
+        loop {
+            if link.try_wait().is_some() {
+                let out = link.kill_and_collect();
+                let err = String::from_utf8_lossy(&out.stderr).into_owned();
+                assert!(
+                    attempt < PORT_TRIES,
+                    "himha link exited ({}): {err}",
+                    out.status
+                );
+                eprintln!("himha link could not listen on {endpoint}: {err}; another port");
+                break;
+            }
+            let addr = ([127, 0, 0, 1], port).into();
+            if TcpStream::connect_timeout(&addr, Duration::from_millis(200)).is_ok() {
+                return (link, endpoint);
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "himha link does not listen on {endpoint} after 10 s"
+            );
+            std::thread::sleep(Duration::from_millis(20));
         }
     }
-}
-
-/// Ends a child process with SIGINT (as Ctrl-C would), bounded.
-fn interrupt(child: &mut std::process::Child) {
-    // SAFETY: plain syscall on our own child.
-    unsafe {
-        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
-    }
-    let t0 = Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        if t0.elapsed() > Duration::from_secs(10) {
-            let _ = child.kill();
-            panic!("child did not stop on SIGINT");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    unreachable!()
 }
 
 #[test]
 fn himha_link_and_himha_uav_as_processes() {
-    let port = free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let cfg = test_config(&endpoint);
+    let _bound = bound(SERVICE_TEST_BOUND);
+    let cfg = test_config("tcp/127.0.0.1:0");
     let service = Service::start(&cfg);
     let mut obs = Observer::connect(&cfg.ipc.instance);
-    let bin = env!("CARGO_BIN_EXE_himha");
-    let mut link = Child(
-        Command::new(bin)
-            .args(["link", "--config"])
-            .arg(repo().join("config/stub.toml"))
-            .args(["--instance", &cfg.ipc.instance, "--zenoh-listen", &endpoint])
-            .env("HIMHA_LOG", "warn")
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let bin = common::BIN;
+    let (link, endpoint) = link_process(&cfg.ipc.instance);
     obs.stand_and_walk(0.0);
     // The UAV tool refreshes the lease for 3 s; its lease is config/stub.toml's (1 s).
-    let out = Command::new(bin)
-        .args([
-            "uav",
-            "--connect",
-            &endpoint,
-            "--dock",
-            "on",
-            "--duration",
-            "3",
-        ])
-        .args(["--refresh-hz", "5", "--json"])
-        .output()
-        .unwrap();
+    doing(&test_name(), "himha uav --dock on");
+    let out = output_within(
+        Command::new(bin)
+            .args([
+                "uav",
+                "--connect",
+                &endpoint,
+                "--dock",
+                "on",
+                "--duration",
+                "3",
+            ])
+            .args(["--refresh-hz", "5", "--json"]),
+        CLI_TIMEOUT,
+    );
     let text = String::from_utf8(out.stdout).unwrap();
-    assert_eq!(out.status.code(), Some(0), "{text}");
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let lines: Vec<serde_json::Value> = text
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
@@ -1004,8 +1480,9 @@ fn himha_link_and_himha_uav_as_processes() {
     let s = obs.wait("docking", Duration::from_secs(1), |s| s.docking == 1);
     assert_eq!(policy_d(&s), 1.0);
 
-    let out = Command::new(bin)
-        .args([
+    doing(&test_name(), "himha uav --dock off");
+    let out = output_within(
+        Command::new(bin).args([
             "uav",
             "--connect",
             &endpoint,
@@ -1013,19 +1490,21 @@ fn himha_link_and_himha_uav_as_processes() {
             "off",
             "--duration",
             "1",
-        ])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(0));
+        ]),
+        CLI_TIMEOUT,
+    );
     let human = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(out.status.code(), Some(0), "{human}");
     assert!(human.contains("== himha uav"), "{human}");
     obs.wait("Locomotion", Duration::from_secs(2), |s| {
         s.mode == Mode::Locomotion as u8
     });
 
-    interrupt(&mut link.0);
-    let mut report = String::new();
-    std::io::Read::read_to_string(link.0.stdout.as_mut().unwrap(), &mut report).unwrap();
+    // Ended as Ctrl-C would: it prints its report and exits.
+    link.signal(libc::SIGINT);
+    doing(&test_name(), "himha link to end on SIGINT");
+    let out = link.finish(Duration::from_secs(10));
+    let report = String::from_utf8_lossy(&out.stdout);
     assert!(report.contains("UAV link: requests"), "{report}");
     assert!(report.contains("0 malformed, 0 oversized"), "{report}");
     service.stop();
@@ -1033,8 +1512,10 @@ fn himha_link_and_himha_uav_as_processes() {
 
 #[test]
 fn client_mode_reaches_a_router_that_comes_up_later() {
-    let port = free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let _bound = bound(SERVICE_TEST_BOUND);
+    // The link connects to this port before anything listens there, so it is picked first; the
+    // router below binds it some 0.7 s later (see `free_port` on why a race is unlikely).
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let mut cfg = test_config(&endpoint);
     cfg.link.mode = "client".into();
     cfg.link.listen = Vec::new();
@@ -1045,15 +1526,9 @@ fn client_mode_reaches_a_router_that_comes_up_later() {
     let link = Link::start(&cfg);
     std::thread::sleep(Duration::from_millis(700));
     // A listening peer stands in for the router (zenoh peers accept clients).
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", r#""peer""#).unwrap();
-    c.insert_json5("listen/endpoints", &format!(r#"["{endpoint}"]"#))
-        .unwrap();
-    c.insert_json5("connect/endpoints", "[]").unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("scouting/gossip/enabled", "false").unwrap();
-    let router = zenoh::open(c).wait().unwrap();
+    let c = loopback_peer(&[&endpoint], &[], None);
+    let router = open_session(c, "the router's session to open")
+        .unwrap_or_else(|e| panic!("the router on {endpoint}: {e}"));
     let status = Inbox::default();
     let inbox = status.clone();
     let sub = router
@@ -1075,5 +1550,5 @@ fn client_mode_reaches_a_router_that_comes_up_later() {
     let r = link.stop();
     assert!(r.published_on(STATUS_KEY) > 0, "{r}");
     drop(sub);
-    let _ = router.close().wait();
+    close_session(router, "the router's session to close");
 }
