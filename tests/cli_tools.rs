@@ -1,7 +1,8 @@
 //! `himha wire decode` and `himha replay` (raw frames and pcap), run as a user would.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
+use std::time::Duration;
 
 use himha::config::{Config, PlantConfig};
 use himha::control::pd::{JointLimits, pd_torques};
@@ -13,14 +14,11 @@ use himha::robot::joints::Sdk;
 use himha::robot::wire::{LOWSTATE_LEN, LowCmd, LowState, MotorCmd};
 use serde_json::Value;
 
-const BIN: &str = env!("CARGO_BIN_EXE_himha");
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
+mod common;
+use common::{BIN, CLI_TIMEOUT, Proc, output_within, root};
 
 fn himha(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(BIN).args(args).output().unwrap();
+    let out = output_within(Command::new(BIN).args(args), CLI_TIMEOUT);
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).into(),
@@ -318,18 +316,19 @@ fn a_missing_onnx_runtime_says_what_to_do() {
     let dir = tempfile::tempdir().unwrap();
     let f = dir.path().join("frames.bin");
     std::fs::write(&f, recorded_frames().concat()).unwrap();
-    let out = Command::new(BIN)
-        .args([
-            "replay",
-            "--config",
-            p(&root().join("config/stub.toml")),
-            "--frames",
-            p(&f),
-        ])
-        .args(["--out", p(&dir.path().join("o.jsonl"))])
-        .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
-        .output()
-        .unwrap();
+    let out = output_within(
+        Command::new(BIN)
+            .args([
+                "replay",
+                "--config",
+                p(&root().join("config/stub.toml")),
+                "--frames",
+                p(&f),
+            ])
+            .args(["--out", p(&dir.path().join("o.jsonl"))])
+            .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so"),
+        CLI_TIMEOUT,
+    );
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("ONNX Runtime is not available"), "{err}");
@@ -341,24 +340,22 @@ fn a_missing_onnx_runtime_says_what_to_do() {
 
 #[test]
 fn himha_plant_answers_commands_as_the_robot_would() {
-    let port = std::net::UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let addr = format!("127.0.0.1:{port}");
-    let child = Command::new(BIN)
-        .args([
-            "plant",
-            "--config",
-            p(&root().join("config/stub.toml")),
-            "--bind",
-            &addr,
-        ])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    // Port 0: the plant takes a free port and says which.
+    let child = Proc::spawn(
+        Command::new(BIN)
+            .args([
+                "plant",
+                "--config",
+                p(&root().join("config/stub.toml")),
+                "--bind",
+                "127.0.0.1:0",
+            ])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped()),
+        "himha plant",
+    );
+    let line = child.line_matching(CLI_TIMEOUT, |l| l.contains(" listening on "));
+    let addr = line.rsplit(' ').next().unwrap().to_owned();
     let mut link =
         himha::robot::udp::RobotLink::open("127.0.0.1:0".parse().unwrap(), addr.parse().unwrap())
             .unwrap();
@@ -374,9 +371,8 @@ fn himha_plant_answers_commands_as_the_robot_would() {
     // The sim stand is pitched 15 degrees: the IMU says so.
     let rpy = link.latest().unwrap().imu.rpy_rad;
     assert!((rpy[1] - 15f32.to_radians()).abs() < 1e-4, "{rpy:?}");
-    // SAFETY: plain kill(2) on our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let out = child.wait_with_output().unwrap();
+    child.signal(libc::SIGTERM);
+    let out = child.finish(Duration::from_secs(10));
     assert!(out.status.success());
     assert!(String::from_utf8_lossy(&out.stdout).contains("commands"));
 }

@@ -3,7 +3,7 @@
 //! in status and in D, and every supervisor trip ends in damping frames within its time.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::sync::MutexGuard;
 use std::time::{Duration, Instant};
 
@@ -13,7 +13,10 @@ use himha::robot::wire::{Remote, buttons};
 use serde_json::Value;
 
 mod common;
-use common::{BIN, ONE_AT_A_TIME, Running, is_damping, root, unique_instance};
+use common::{
+    BIN, CLI_TIMEOUT, ONE_AT_A_TIME, Proc, Running, bound, is_damping, output_within, root,
+    unique_instance,
+};
 
 const DEFAULT_POSE: [f64; 3] = [0.0, 0.8, -1.5];
 
@@ -398,7 +401,7 @@ fn sigterm_ends_in_damping_and_a_clean_exit() {
     let mut s = start(Setup::default());
     s.stand();
     let child = s.terminate();
-    let out = child.wait_with_output().unwrap();
+    let out = child.finish(Duration::from_secs(10));
     assert!(
         out.status.success(),
         "{}",
@@ -410,14 +413,14 @@ fn sigterm_ends_in_damping_and_a_clean_exit() {
 
 #[test]
 fn cli_without_a_service_says_so_and_fails() {
-    let out = Command::new(BIN)
-        .args([
+    let out = output_within(
+        Command::new(BIN).args([
             "status",
             "--instance",
             &format!("nobody-{}", std::process::id()),
-        ])
-        .output()
-        .unwrap();
+        ]),
+        CLI_TIMEOUT,
+    );
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no himha service is running"));
 }
@@ -427,11 +430,10 @@ fn a_bad_config_is_refused_with_file_and_key() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("bad.toml");
     std::fs::write(&p, "[safety]\nsilence_timeout_ms = 0\nmax_tilt = 3\n").unwrap();
-    let out = Command::new(BIN)
-        .args(["run", "--config"])
-        .arg(&p)
-        .output()
-        .unwrap();
+    let out = output_within(
+        Command::new(BIN).args(["run", "--config"]).arg(&p),
+        CLI_TIMEOUT,
+    );
     assert_eq!(out.status.code(), Some(1));
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(e.contains("bad.toml") && e.contains("max_tilt"), "{e}");
@@ -492,7 +494,7 @@ fn a_robot_stopped_by_stand_stays_still_when_docking_is_asked_for() {
         std::thread::sleep(Duration::from_millis(20));
     }
     // The walk's own process learned that its command ended, said so and failed.
-    let (code, out) = s.walker_output(walker);
+    let (code, out) = s.walker_output(walker, Duration::from_secs(10));
     assert_eq!(code, Some(2), "{out}");
     assert!(out.contains("velocity command has ended"), "{out}");
     // The same after damp, clear, stand.
@@ -646,7 +648,7 @@ fn shutdown_keeps_damping_until_the_legs_rest_then_exits() {
     let mut child = child;
     let mut last_count = s.plant.status().commands;
     let mut last_at = t0;
-    while child.try_wait().unwrap().is_none() {
+    while child.try_wait().is_none() {
         assert!(t0.elapsed() < Duration::from_secs(5), "no exit");
         let p = s.plant.status();
         if p.commands != last_count {
@@ -672,7 +674,7 @@ fn shutdown_keeps_damping_until_the_legs_rest_then_exits() {
         "exit after {:?}",
         t0.elapsed()
     );
-    assert!(child.wait().unwrap().success());
+    assert!(child.finish(Duration::from_secs(5)).status.success());
 }
 
 /// Checks one kind of tick's figures: every phase, wall and CPU time present, and the phases'
@@ -756,33 +758,28 @@ fn status_shows_where_each_ticks_time_goes_once_and_watched() {
 
 /// Lines a `himha status --watch` (with `extra` arguments) printed within `secs`.
 fn watch_lines(s: &Service, extra: &[&str], secs: f64) -> Vec<String> {
-    use std::io::BufRead;
-    let mut child = Command::new(BIN)
-        .args(["status", "--watch", "--instance", &s.instance])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let out = child.stdout.take().unwrap();
-    let reader = std::thread::spawn(move || {
-        std::io::BufReader::new(out)
-            .lines()
-            .map_while(Result::ok)
-            .collect::<Vec<_>>()
-    });
+    let child = Proc::piped(
+        Command::new(BIN)
+            .args(["status", "--watch", "--instance", &s.instance])
+            .args(extra),
+        "himha status --watch",
+    );
     std::thread::sleep(Duration::from_secs_f64(secs));
-    child.kill().unwrap();
-    child.wait().unwrap();
-    reader.join().unwrap()
+    let out = child.kill_and_collect();
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(str::to_owned)
+        .collect()
 }
 
 #[test]
 fn the_sim_summary_says_where_the_time_went_beside_the_machines_floor() {
     let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _bound = bound(Duration::from_secs(120));
     let dir = tempfile::tempdir().unwrap();
     let summary = dir.path().join("summary.json");
-    let out = Command::new(BIN)
-        .args(["sim", "--config"])
+    let mut cmd = Command::new(BIN);
+    cmd.args(["sim", "--config"])
         .arg(root().join("config/stub.toml"))
         .args([
             "--no-link",
@@ -796,9 +793,8 @@ fn the_sim_summary_says_where_the_time_went_beside_the_machines_floor() {
         .args(["--instance", &format!("simsum-{}", std::process::id())])
         .arg("--summary-json")
         .arg(&summary)
-        .env("HIMHA_LOG", "warn")
-        .output()
-        .unwrap();
+        .env("HIMHA_LOG", "warn");
+    let out = output_within(&mut cmd, Duration::from_secs(90));
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -853,7 +849,7 @@ fn the_cpu_idle_latency_limit_is_held_while_the_service_runs() {
         assert_eq!(held_us(), Some(0), "held at 0 while the service runs");
     }
     let child = s.terminate();
-    let out = child.wait_with_output().unwrap();
+    let out = child.finish(Duration::from_secs(10));
     let text = String::from_utf8_lossy(&out.stdout);
     if writable {
         assert_eq!(held_us(), before, "released when the service ends");
@@ -862,4 +858,39 @@ fn the_cpu_idle_latency_limit_is_held_while_the_service_runs() {
         // Without the right to set it, the run says so (and starts: not required).
         assert!(text.contains("cpu_dma_latency 0 us"), "{text}");
     }
+}
+
+/// `himha sim` fails (exit 3, with the reason) when a demo step is refused: here the robot is
+/// already tripped by a silent robot before the demo walks.
+#[test]
+fn himha_sim_fails_when_a_demo_step_is_refused() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _bound = bound(Duration::from_secs(120));
+    let dir = tempfile::tempdir().unwrap();
+    // The plant stops answering 2 s in: the silence trip latches and the walk is refused.
+    let cfg = dir.path().join("silent.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[policy]\nmodel = {:?}\n[link]\nenabled = false\n[modes]\nstand_feedforward = false\n\
+             [plant]\nphysics = \"stub\"\n[plant.faults]\nsilent_after_ms = 1500.0\nsilent_for_ms = 60000.0\n",
+            root().join("policies/himha_test.onnx")
+        ),
+    )
+    .unwrap();
+    let out = output_within(
+        Command::new(BIN)
+            .args(["sim", "--config"])
+            .arg(&cfg)
+            .args(["--robot", "127.0.0.1:0", "--bind", "127.0.0.1:0"])
+            .args(["--instance", &unique_instance("simfail"), "--duration", "8"])
+            .env("HIMHA_LOG", "warn"),
+        Duration::from_secs(90),
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(3), "{text}");
+    assert!(
+        text.contains("himha sim FAILED: demo script") && text.contains("refused"),
+        "{text}"
+    );
 }

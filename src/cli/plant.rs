@@ -29,7 +29,12 @@ pub fn plant(
             truth_instance: Some(instance.unwrap_or_else(|| cfg.ipc.instance.clone())),
         },
     )?;
-    tracing::info!("{} listening on {}", plant.describe(), plant.addr());
+    // On stdout, so a caller that asked for port 0 learns the port.
+    println!(
+        "himha plant: {} listening on {}",
+        plant.describe(),
+        plant.addr()
+    );
     while !signals::received() {
         std::thread::sleep(Duration::from_millis(50));
     }
