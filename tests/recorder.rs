@@ -27,7 +27,9 @@ use himha::record::{
 };
 use himha::robot::wire::LowState;
 
-const BIN: &str = env!("CARGO_BIN_EXE_himha");
+mod common;
+use common::{BIN, Proc, ServiceThread, bound};
+
 static N: AtomicU32 = AtomicU32::new(0);
 
 fn instance(tag: &str) -> String {
@@ -53,19 +55,38 @@ fn config(instance: &str, plant: &PlantHandle) -> Config {
     cfg
 }
 
-/// Stand, then walk with a velocity command, then dock: the policy runs. Panics with the
-/// service's own result when it ended before answering.
-fn drive<T: std::fmt::Debug>(
-    instance: &str,
-    svc: std::thread::JoinHandle<T>,
-) -> std::thread::JoinHandle<T> {
+type Service = ServiceThread<Result<RunSummary, himha::control::service::ServiceError>>;
+
+/// The service on a thread of its own, running until its stop flag is set (dropping the
+/// handle sets it): a test that fails stops it instead of hanging in a join.
+fn service(cfg: &Config, inst: &str) -> Service {
+    let stop = Arc::new(AtomicBool::new(false));
+    let (cfg, inst) = (cfg.clone(), inst.to_owned());
+    let flag = Arc::clone(&stop);
+    ServiceThread::spawn(format!("the service {inst}"), stop, move || {
+        run_service(
+            &cfg,
+            ServiceOptions {
+                instance: inst,
+                duration: None,
+                stop: flag,
+            },
+        )
+    })
+}
+
+/// Stand, then walk with a velocity command, then dock: the policy runs. On a failure the
+/// service is stopped and the test fails with what the service itself says of its run
+/// (its modes, trips and link counters), within the bound.
+fn drive(instance: &str, svc: Service) -> Service {
     if let Err(e) = requests(instance, &svc) {
-        panic!("{e}; the service thread returned {:?}", svc.join());
+        let summary = svc.stop(Duration::from_secs(20));
+        panic!("{e}; the service's own account: {summary:#?}");
     }
     svc
 }
 
-fn requests<T>(instance: &str, svc: &std::thread::JoinHandle<T>) -> Result<(), String> {
+fn requests(instance: &str, svc: &Service) -> Result<(), String> {
     // Generous: a debug-build service among other test processes on a loaded 2-core machine
     // can take several seconds to start answering.
     let deadline = Instant::now() + Duration::from_secs(30);
@@ -78,11 +99,15 @@ fn requests<T>(instance: &str, svc: &std::thread::JoinHandle<T>) -> Result<(), S
                 args,
             },
         ) {
-            // Walking and docking wait for the stand-up to finish, which a loaded machine
-            // (a loop held back, skipping periods) can make later than planned.
-            Ok(r) if r.accepted != 0 || k == kind::STAND => return Ok(()),
+            // Every step must be accepted. Standing waits for the robot's first state, and
+            // walking and docking for the stand-up to finish, which a loaded machine (a loop
+            // held back, skipping periods) can make later than planned.
+            Ok(r) if r.accepted != 0 => return Ok(()),
             Ok(r) if Instant::now() > deadline => return Err(format!("refused: {}", r.text())),
-            Ok(_) => std::thread::sleep(Duration::from_millis(50)),
+            Ok(r) => {
+                eprintln!("{instance}: {} (asking again)", r.text());
+                std::thread::sleep(Duration::from_millis(50));
+            }
             Err(e) if Instant::now() > deadline || svc.is_finished() => {
                 return Err(format!("service did not answer: {e}"));
             }
@@ -107,6 +132,7 @@ fn recorded_run_with(
     secs: f64,
     tweak: impl FnOnce(&mut RecorderSettings),
 ) -> (RunSummary, RecordReport, tempfile::TempDir, Config) {
+    let _bound = bound(Duration::from_secs(150));
     let inst = instance(tag);
     let plant = PlantHandle::spawn(
         &himha::config::PlantConfig::default(),
@@ -120,15 +146,15 @@ fn recorded_run_with(
     tweak(&mut settings);
     let stop = Arc::new(AtomicBool::new(false));
     let rec = {
-        let stop = Arc::clone(&stop);
-        std::thread::spawn(move || {
+        let flag = Arc::clone(&stop);
+        ServiceThread::spawn("the recorder", stop, move || {
             himha::record::record(
                 &settings,
                 &RecordOptions {
                     wait_for_service: Some(Duration::from_secs(30)),
                     exit_when_idle: None,
                     duration: None,
-                    stop,
+                    stop: flag,
                     honour_signals: false,
                 },
             )
@@ -136,29 +162,11 @@ fn recorded_run_with(
     };
     // The service runs until told to stop, `secs` after the last request was accepted: a
     // loaded machine that is slow to stand the robot up cannot end the run before it walks.
-    let svc_stop = Arc::new(AtomicBool::new(false));
-    let svc = {
-        let cfg = cfg.clone();
-        let inst = inst.clone();
-        let stop = Arc::clone(&svc_stop);
-        std::thread::spawn(move || {
-            run_service(
-                &cfg,
-                ServiceOptions {
-                    instance: inst,
-                    duration: None,
-                    stop,
-                },
-            )
-        })
-    };
-    let svc = drive(&inst, svc);
+    let svc = drive(&inst, service(&cfg, &inst));
     std::thread::sleep(Duration::from_secs_f64(secs));
-    svc_stop.store(true, Ordering::Relaxed);
-    let summary = svc.join().unwrap().unwrap();
+    let summary = svc.stop(Duration::from_secs(20)).unwrap();
     // Everything the service published is queued for the recorder by now.
-    stop.store(true, Ordering::Relaxed);
-    let report = rec.join().unwrap().unwrap();
+    let report = rec.stop(Duration::from_secs(30)).unwrap();
     plant.stop();
     (summary, report, dir, cfg)
 }
@@ -361,6 +369,7 @@ fn files_rotate_by_size_without_losing_ticks() {
 
 #[test]
 fn a_recorder_killed_with_sigkill_leaves_a_file_that_reads() {
+    let _bound = bound(Duration::from_secs(150));
     let inst = instance("kill");
     let plant = PlantHandle::spawn(
         &himha::config::PlantConfig::default(),
@@ -369,32 +378,19 @@ fn a_recorder_killed_with_sigkill_leaves_a_file_that_reads() {
     .unwrap();
     let cfg = config(&inst, &plant);
     let dir = tempfile::tempdir().unwrap();
-    let svc = {
-        let cfg = cfg.clone();
-        let inst = inst.clone();
-        std::thread::spawn(move || {
-            run_service(
-                &cfg,
-                ServiceOptions {
-                    instance: inst,
-                    duration: Some(Duration::from_secs(5)),
-                    stop: Arc::new(AtomicBool::new(false)),
-                },
-            )
-        })
-    };
-    let mut child = Command::new(BIN)
-        .args(["record", "--instance", &inst, "--out"])
-        .arg(dir.path())
-        .env("HIMHA_LOG", "warn")
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let svc = drive(&inst, svc);
+    let child = Proc::spawn(
+        Command::new(BIN)
+            .args(["record", "--instance", &inst, "--out"])
+            .arg(dir.path())
+            .env("HIMHA_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped()),
+        "himha record",
+    );
+    let svc = drive(&inst, service(&cfg, &inst));
     std::thread::sleep(Duration::from_millis(1500));
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
-    svc.join().unwrap().unwrap();
+    child.kill_and_collect(); // SIGKILL
+    svc.stop(Duration::from_secs(20)).unwrap();
     plant.stop();
 
     let files = himha::record::recordings_in(dir.path()).unwrap();

@@ -183,10 +183,23 @@ pub fn drive(instance: String, seconds: f64) -> std::thread::JoinHandle<()> {
             };
             ipcsvc::call(&client, &instance, msg, Duration::from_secs(1)).unwrap()
         };
-        std::thread::sleep(Duration::from_millis(300));
-        send(kind::STAND, [0.0; 4]);
+        // Each step is asked for until it is accepted (the stand waits for the robot's first
+        // state, the walk for the stand-up), within 20 s: a refused step would bench a robot
+        // that never walked.
+        let until_accepted = |k: u32, args: [f32; 4]| {
+            let deadline = Instant::now() + Duration::from_secs(20);
+            loop {
+                let r = send(k, args);
+                if r.accepted != 0 {
+                    return;
+                }
+                assert!(Instant::now() < deadline, "refused for 20 s: {}", r.text());
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        };
+        until_accepted(kind::STAND, [0.0; 4]);
         std::thread::sleep(Duration::from_millis(2500));
-        send(kind::WALK, [0.3, 0.0, 0.1, 3600.0]);
+        until_accepted(kind::WALK, [0.3, 0.0, 0.1, 3600.0]);
         let t_dock = start.elapsed().as_secs_f64() + (seconds - 3.0) / 2.0;
         while start.elapsed().as_secs_f64() < seconds - 0.5 {
             if start.elapsed().as_secs_f64() > t_dock {
