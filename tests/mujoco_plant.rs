@@ -2,7 +2,7 @@
 //! stand-up from lying, damping, sit-down, a fall with the random test network, the IMU on a
 //! slope. The plant runs in this process, so the tests read its ground truth directly.
 
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::sync::MutexGuard;
 use std::time::{Duration, Instant};
 
@@ -11,7 +11,10 @@ use himha::plant::{GroundTruth, MujocoPlant, PlantHandle, PlantOptions, Scene};
 use serde_json::Value;
 
 mod common;
-use common::{BIN, ONE_AT_A_TIME, Running, is_damping, root, unique_instance};
+use common::{
+    BIN, ONE_AT_A_TIME, Proc, Running, bound, doing, is_damping, output_within, root,
+    unique_instance,
+};
 
 /// The service under test and the MuJoCo plant it drives; the service ends first.
 struct Sim {
@@ -154,7 +157,7 @@ fn walking_the_random_network_downhill_falls_and_the_imu_trips_it() {
     let s = start("slope:-10");
     s.stand();
     assert_eq!(s.must_status()["trips"], 0);
-    let mut walk = s.cli_running(&["walk", "--vx", "0.5", "--for", "10"]);
+    let walk = s.cli_running(&["walk", "--vx", "0.5", "--for", "10"]);
     let walk_at = Instant::now();
     let mut first_over: Option<(Instant, GroundTruth)> = None;
     let mut damped_at = None;
@@ -192,7 +195,7 @@ fn walking_the_random_network_downhill_falls_and_the_imu_trips_it() {
     assert_eq!(v["mode"], "Damping");
     assert!(is_damping(&s.plant.status().last_cmd.unwrap()));
     // The walk's renewal is refused once the trip is latched: the CLI ends, exit 2.
-    assert_eq!(walk.wait().unwrap().code(), Some(2));
+    assert_eq!(walk.finish(Duration::from_secs(10)).status.code(), Some(2));
 }
 
 #[test]
@@ -232,55 +235,164 @@ fn on_a_15_degree_slope_the_imu_reads_the_slope_and_the_trunk() {
     assert_eq!(v["trips"], 0, "{v}");
 }
 
-#[test]
-fn a_recorded_mujoco_sim_plots_the_estimate_against_the_truth_and_summarises_the_run() {
-    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = tempfile::tempdir().unwrap();
-    let instance = format!("mjsim-{}", std::process::id());
-    let summary = dir.path().join("summary.json");
-    let rec_dir = dir.path().join("rec");
-    let recorder = Command::new(BIN)
-        .args(["record", "--instance", &instance, "--out"])
-        .arg(&rec_dir)
-        .args(["--wait", "30", "--idle-exit", "2"])
-        .env("HIMHA_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let sim = Command::new(BIN)
-        .args(["sim", "--plant", "mujoco", "--scene", "flat", "--no-link"])
-        .args([
-            "--instance",
-            &instance,
-            "--duration",
-            "14",
-            "--summary-json",
-        ])
-        .arg(&summary)
-        .env("HIMHA_LOG", "warn")
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&sim.stdout);
-    assert!(
-        sim.status.success(),
-        "{text}{}",
-        String::from_utf8_lossy(&sim.stderr)
-    );
-    assert!(text.contains("MuJoCo plant (scene flat)"), "{text}");
-    assert!(text.contains("velocity estimate vs truth"), "{text}");
-    let rec = recorder.wait_with_output().unwrap();
-    assert!(
-        rec.status.success(),
-        "{}",
-        String::from_utf8_lossy(&rec.stderr)
-    );
+/// The demo's walk: 0.3 m/s from 0.3 s after the stand-up until 7 s later (`cli::sim`'s
+/// `demo_script` at `--duration 14`).
+const DEMO_WALK_MPS: f64 = 0.3;
+const DEMO_WALK_S: f64 = 7.0;
 
-    // The summary: loop and link figures, modes with their times, trips, the ground truth.
-    let v: Value = serde_json::from_slice(&std::fs::read(&summary).unwrap()).unwrap();
-    assert_eq!(v["plant"]["physics"], "mujoco");
-    assert!(v["loop"]["ticks"].as_u64().unwrap() > 5000, "{}", v["loop"]);
-    assert!(v["robot_link"]["accepted"].as_u64().unwrap() > 5000);
+/// What one `himha sim` demo run with the shipped policy gave.
+struct DemoRun {
+    exit: Option<i32>,
+    text: String,
+    summary: Value,
+    /// Mean |g_x|, |g_y| of the IMU's projected gravity: in Locomotion from 1 s after the walk
+    /// began, and in Docking from 1 s after D = 1.
+    walking_g: [f64; 2],
+    docking_g: [f64; 2],
+    _dir: tempfile::TempDir,
+}
+
+/// Mean |g_x|, |g_y| of the states `keep` selects.
+#[derive(Default)]
+struct MeanTilt {
+    sum: [f64; 2],
+    n: u64,
+}
+
+impl MeanTilt {
+    fn add(&mut self, q: [f32; 4]) {
+        let g = himha::policy::observation::projected_gravity(q);
+        self.sum[0] += f64::from(g[0].abs());
+        self.sum[1] += f64::from(g[1].abs());
+        self.n += 1;
+    }
+    fn mean(&self) -> [f64; 2] {
+        let n = self.n.max(1) as f64;
+        [self.sum[0] / n, self.sum[1] / n]
+    }
+}
+
+/// `himha sim` (the README's main job: the MuJoCo plant, the shipped policy, the demo) on
+/// `scene`, on free ports, with its summary and, read from the service's own state over
+/// iceoryx2, the trunk's tilt while walking and while docking. `extra` is added to the command
+/// line. With `rec_dir` a `himha record` records the run there.
+fn demo_run(scene: &str, extra: &[&str], rec_dir: Option<&std::path::Path>) -> DemoRun {
+    use himha::control::Mode;
+    use himha::ipc::service as ipcsvc;
+    let dir = tempfile::tempdir().unwrap();
+    let instance = unique_instance("demo");
+    let summary = dir.path().join("summary.json");
+    let recorder = rec_dir.map(|rec_dir| {
+        Proc::piped(
+            Command::new(BIN)
+                .args(["record", "--instance", &instance, "--out"])
+                .arg(rec_dir)
+                .args(["--wait", "60", "--idle-exit", "2"])
+                .env("HIMHA_LOG", "warn"),
+            "himha record",
+        )
+    });
+    let sim = Proc::piped(
+        Command::new(BIN)
+            .args(["sim", "--plant", "mujoco", "--scene", scene, "--no-link"])
+            .args(["--robot", "127.0.0.1:0", "--bind", "127.0.0.1:0"])
+            .args(["--instance", &instance, "--duration", "14"])
+            .arg("--summary-json")
+            .arg(&summary)
+            .args(extra)
+            .env("HIMHA_LOG", "warn")
+            .current_dir(root()),
+        format!("himha sim --scene {scene}"),
+    );
+    // The service's state, as any local program reads it, until the sim exits.
+    doing(&common::test_name(), "the demo run");
+    let node = ipcsvc::node(&instance, "demo_watch").unwrap();
+    let mut sub = None;
+    let (mut walking, mut docking) = (MeanTilt::default(), MeanTilt::default());
+    let (mut walk_since, mut dock_since) = (None::<u64>, None::<u64>);
+    let mut sim = Some(sim);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let exit = loop {
+        if sub.is_none() {
+            sub = ipcsvc::state_subscriber(&node, &instance, 512).ok();
+        }
+        while let Some(st) = sub.as_ref().and_then(|s| s.receive().ok().flatten()) {
+            let st = *st.payload();
+            let t = st.time_ns;
+            match Mode::from_u8(st.mode) {
+                Some(Mode::Locomotion) => {
+                    dock_since = None;
+                    if t - *walk_since.get_or_insert(t) > 1_000_000_000 {
+                        walking.add(st.quaternion_wxyz);
+                    }
+                }
+                Some(Mode::Docking) => {
+                    if t - *dock_since.get_or_insert(t) > 1_000_000_000 {
+                        docking.add(st.quaternion_wxyz);
+                    }
+                }
+                _ => (walk_since, dock_since) = (None, None),
+            }
+        }
+        if let Some(status) = sim.as_mut().unwrap().try_wait() {
+            break status.code();
+        }
+        assert!(
+            Instant::now() < deadline,
+            "himha sim ran past 120 s: {:?}",
+            sim.take().unwrap().kill_and_collect()
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    let out = sim.take().unwrap().finish(Duration::from_secs(5));
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    if let Some(rec) = recorder {
+        let rec = rec.finish(Duration::from_secs(30));
+        assert!(
+            rec.status.success(),
+            "{}",
+            String::from_utf8_lossy(&rec.stderr)
+        );
+    }
+    let summary = std::fs::read(&summary)
+        .map(|b| serde_json::from_slice(&b).unwrap())
+        .unwrap_or(Value::Null);
+    println!(
+        "demo on {scene}: exit {exit:?}; walking |g| {:?} over {} states, docking |g| {:?} over {}",
+        walking.mean(),
+        walking.n,
+        docking.mean(),
+        docking.n
+    );
+    DemoRun {
+        exit,
+        text,
+        summary,
+        walking_g: walking.mean(),
+        docking_g: docking.mean(),
+        _dir: dir,
+    }
+}
+
+/// The README's main job with the shipped policy: it walks what the demo asks, without a
+/// fall or a trip, its velocity estimate follows the truth, and `himha sim` says so with exit
+/// 0. The random test network in its place (which crouches and does not walk), or a deployment
+/// that feeds the network a wrong history order or scales its actions wrongly, fails here.
+#[test]
+fn the_shipped_policy_walks_the_demo_and_its_estimate_follows_the_truth() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _bound = bound(Duration::from_secs(200));
+    let rec_dir = tempfile::tempdir().unwrap();
+    let r = demo_run("flat", &[], Some(rec_dir.path()));
+    let v = &r.summary;
+    assert_eq!(r.exit, Some(0), "{}", r.text);
+    assert!(r.text.contains("MuJoCo plant (scene flat)"), "{}", r.text);
+
+    // Every mode of the demo, no trip.
     let modes: Vec<&str> = v["modes"]
         .as_array()
         .unwrap()
@@ -297,28 +409,44 @@ fn a_recorded_mujoco_sim_plots_the_estimate_against_the_truth_and_summarises_the
     ] {
         assert!(modes.contains(&m), "{m} missing from {modes:?}");
     }
-    assert!(
-        v["modes"][1]["for_s"].as_f64().unwrap() > 1.0,
-        "{}",
-        v["modes"]
-    );
+    assert_eq!(v["trips"], serde_json::json!([]), "{}", r.text);
+    assert!(v["loop"]["ticks"].as_u64().unwrap() > 5000, "{}", v["loop"]);
+    assert!(v["robot_link"]["accepted"].as_u64().unwrap() > 5000);
+
+    // It walked: the true displacement is near what the demo asks (0.3 m/s for 7 s), with no
+    // fall; it stood up to its height and lay down again.
     let gt = &v["ground_truth"];
     assert_eq!(gt["scene"], "flat");
+    assert_eq!(gt["falls"], 0, "{gt}");
+    let asked = DEMO_WALK_MPS * DEMO_WALK_S;
+    let moved = gt["displacement_m"].as_f64().unwrap();
+    println!("displacement {moved:.2} m of the {asked:.2} m asked");
+    assert!(
+        (0.6 * asked..1.3 * asked).contains(&moved),
+        "walked {moved:.2} m where the demo asks {asked:.2} m: {gt}"
+    );
     let h = &gt["base_height_m"];
     assert!(
         h["max"].as_f64().unwrap() > 0.3 && h["min"].as_f64().unwrap() < 0.08,
         "{h}"
     );
-    assert!(gt["distance_travelled_m"].as_f64().unwrap() >= 0.0);
-    assert!(gt["falls"].is_u64());
+
+    // The velocity estimate the UAV receives: within 0.06 m/s RMS (the shipped policy's is
+    // about 0.025; the random network's, which does not walk, 0.11).
     let e = &v["velocity_estimate_error"];
-    assert!(e["pairs"].as_u64().unwrap() > 50, "{e}");
+    assert!(e["pairs"].as_u64().unwrap() > 200, "{e}");
     let rms = e["rms_xy_mps"].as_f64().unwrap();
-    assert!(rms.is_finite() && rms > 0.0 && rms < 2.0, "{e}");
-    println!("summary: velocity estimate RMS {e}");
+    println!("velocity estimate RMS {rms:.3} m/s");
+    assert!(rms < 0.06, "estimate RMS {rms:.3} m/s: {e}");
+    // Walking on flat ground the trunk stays level either way.
+    assert!(
+        r.walking_g[0] < 0.1 && r.docking_g[0] < 0.1,
+        "{:?}",
+        r.walking_g
+    );
 
     // The recording holds the truth; the plot draws it and prints the error.
-    let files = himha::record::recordings_in(&rec_dir).unwrap();
+    let files = himha::record::recordings_in(rec_dir.path()).unwrap();
     assert_eq!(files.len(), 1, "{files:?}");
     let mut truths = 0;
     himha::record::read_messages(&files[0], |m| {
@@ -328,14 +456,15 @@ fn a_recorded_mujoco_sim_plots_the_estimate_against_the_truth_and_summarises_the
     })
     .unwrap();
     assert!(truths > 1000, "{truths} truth messages");
-    let out = dir.path().join("fig");
-    let plot = Command::new(BIN)
-        .arg("plot")
-        .arg(&files[0])
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let out = rec_dir.path().join("fig");
+    let plot = output_within(
+        Command::new(BIN)
+            .arg("plot")
+            .arg(&files[0])
+            .arg("--out")
+            .arg(&out),
+        Duration::from_secs(60),
+    );
     let text = String::from_utf8_lossy(&plot.stdout);
     assert!(
         plot.status.success(),
@@ -344,7 +473,30 @@ fn a_recorded_mujoco_sim_plots_the_estimate_against_the_truth_and_summarises_the
     );
     assert!(text.contains("velocity estimate vs truth"), "{text}");
     assert!(out.join("velocity.png").exists() && out.join("levelling.png").exists());
-    println!("{text}");
+}
+
+/// D reaches the network in its slot: on a 5° incline the shipped policy's trunk follows the
+/// slope while walking with D = 0 and levels from 1 s after the docking request (mean |g_x|,
+/// |g_y| < 0.05), in the same demo run. A deployment that puts D anywhere else levels nothing.
+#[test]
+fn the_shipped_policy_levels_its_trunk_when_docking_on_a_5_degree_incline() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _bound = bound(Duration::from_secs(200));
+    let r = demo_run("slope:5", &[], None);
+    assert_eq!(r.exit, Some(0), "{}", r.text);
+    assert_eq!(r.summary["ground_truth"]["falls"], 0, "{}", r.text);
+    let [wx, _] = r.walking_g;
+    let [dx, dy] = r.docking_g;
+    assert!(
+        dx < 0.05 && dy < 0.05,
+        "docking: mean |g_x| {dx:.3}, |g_y| {dy:.3} (walking with D = 0: {wx:.3})"
+    );
+    // With D = 0 it follows the 5° incline (sin 5° = 0.087) by more than half.
+    assert!(wx > 0.045, "walking with D = 0: mean |g_x| {wx:.3}");
+    assert!(
+        wx - dx > 0.02,
+        "D changed the tilt only from {wx:.3} to {dx:.3}"
+    );
 }
 
 #[test]

@@ -104,11 +104,13 @@ pub fn sim(
     stop_link(link);
     stop_recorder(recorder);
     let summary = summary?;
+    // What makes the run a failure: a demo step refused or unanswered, a fall.
+    let mut failures = Vec::new();
     if let Some(d) = driver {
         match d.join() {
             Ok(Ok(())) => {}
-            Ok(Err(e)) => println!("demo script: {e:#}"),
-            Err(_) => println!("demo script panicked"),
+            Ok(Err(e)) => failures.push(format!("demo script: {e:#}")),
+            Err(_) => failures.push("demo script panicked".to_owned()),
         }
     }
     let estimate = match watcher.map(|w| w.join()) {
@@ -158,7 +160,18 @@ pub fn sim(
         println!("summary -> {}", path.display());
     }
     plant.stop();
-    Ok(0)
+    if let Some(t) = &truth
+        && t.falls > 0
+    {
+        failures.push(format!("the robot fell {} time(s)", t.falls));
+    }
+    if failures.is_empty() {
+        return Ok(0);
+    }
+    for f in &failures {
+        println!("himha sim FAILED: {f}");
+    }
+    Ok(3)
 }
 
 fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
@@ -178,6 +191,16 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
             Err(_) => std::thread::sleep(Duration::from_millis(50)),
         }
     };
+    // The script starts once the robot answers: a stand before its first state is refused.
+    loop {
+        match ipcsvc::latest_state(instance, Duration::from_millis(500)) {
+            Ok(s) if s.robot_ok != 0 => break,
+            _ if start.elapsed() > Duration::from_secs(20) => {
+                anyhow::bail!("no state from the robot within 20 s of the service's start")
+            }
+            _ => std::thread::sleep(Duration::from_millis(20)),
+        }
+    }
     let t0 = Instant::now();
     let at = |s: f64| {
         let t = t0 + Duration::from_secs_f64(s);
@@ -185,19 +208,30 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
             std::thread::sleep(d);
         }
     };
-    let say = |k: u32, args: [f32; 4]| -> Result<()> {
-        let r = ipcsvc::call(
-            &client,
-            instance,
+    // Every step must be accepted: a refusal (a trip, a mode that does not allow it) ends the
+    // demo with the service's reason, and `himha sim` fails.
+    let send = |msg: CommandMsg, show: bool| -> Result<()> {
+        let r = ipcsvc::call(&client, instance, msg, Duration::from_secs(1))?;
+        if show || r.accepted == 0 {
+            println!("[{:6.2} s] {}", t0.elapsed().as_secs_f64(), r.text());
+        }
+        anyhow::ensure!(
+            r.accepted != 0,
+            "refused at {:.2} s: {}",
+            t0.elapsed().as_secs_f64(),
+            r.text()
+        );
+        Ok(())
+    };
+    let say = |k: u32, args: [f32; 4]| {
+        send(
             CommandMsg {
                 kind: k,
                 source: 0,
                 args,
             },
-            Duration::from_secs(1),
-        )?;
-        println!("[{:6.2} s] {}", t0.elapsed().as_secs_f64(), r.text());
-        Ok(())
+            true,
+        )
     };
     let scale = (duration / 14.0).min(1.0);
     at(0.5 * scale);
@@ -215,13 +249,7 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
         source: 0,
         args: [velocity[0], velocity[1], velocity[2], left_s as f32],
     };
-    let r = ipcsvc::call(
-        &client,
-        instance,
-        walk(kind::WALK, walk_until - walk_at),
-        Duration::from_secs(1),
-    )?;
-    println!("[{:6.2} s] {}", t0.elapsed().as_secs_f64(), r.text());
+    send(walk(kind::WALK, walk_until - walk_at), true)?;
     let dock_on = CommandMsg {
         kind: kind::DOCK_ON,
         source: 0,
@@ -233,13 +261,12 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
     while t + 0.2 < walk_until {
         t += 0.1;
         at(t);
-        let renew = walk(kind::WALK_RENEW, walk_until - t);
-        ipcsvc::call(&client, instance, renew, Duration::from_secs(1))?;
+        send(walk(kind::WALK_RENEW, walk_until - t), false)?;
         if t >= next_lease_at && t < dock_off_at {
             if next_lease_at == dock_at {
                 say(dock_on.kind, dock_on.args)?;
             } else {
-                ipcsvc::call(&client, instance, dock_on, Duration::from_secs(1))?;
+                send(dock_on, false)?;
             }
             next_lease_at = t + 0.3;
         }
