@@ -72,6 +72,12 @@ pub enum IpcError {
     NoService(String),
     #[error("himha service on instance {instance:?} did not answer within {timeout_ms} ms")]
     Timeout { instance: String, timeout_ms: u64 },
+    /// The state service exists but nothing was published on it in time: a service that is
+    /// starting, stalled or stopped, not a missing one.
+    #[error(
+        "himha service on instance {instance:?} published no state within {timeout_ms} ms (starting, stalled or stopped)"
+    )]
+    NoState { instance: String, timeout_ms: u64 },
     #[error("iceoryx2: {what}: {message}")]
     Iceoryx { what: &'static str, message: String },
 }
@@ -458,7 +464,10 @@ pub fn latest_state(instance: &str, timeout: Duration) -> Result<LocoState, IpcE
             return Ok(s);
         }
         if Instant::now() > deadline {
-            return Err(IpcError::NoService(instance.to_owned()));
+            return Err(IpcError::NoState {
+                instance: instance.to_owned(),
+                timeout_ms: timeout.as_millis() as u64,
+            });
         }
         std::thread::sleep(Duration::from_millis(2));
     }
