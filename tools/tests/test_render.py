@@ -15,21 +15,25 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 ROOT = Path(__file__).resolve().parents[2]
 MODEL = ROOT / "assets" / "aliengo" / "aliengo.xml"
 
-mujoco = pytest.importorskip("mujoco")
-Image = pytest.importorskip("PIL.Image")
+# Both come with tools/requirements.txt; a missing one is a failed install, not a reason to skip.
+import mujoco  # noqa: E402
+from PIL import Image  # noqa: E402
 from mcap.writer import Writer  # noqa: E402
 
+RUN_TIMEOUT_S = 120
 
-def egl_works():
+
+@pytest.fixture(scope="module")
+def offscreen_gl():
+    """An offscreen OpenGL context, or a failure that says what to install (never a skip)."""
     try:
         m = mujoco.MjModel.from_xml_path(str(MODEL))
         mujoco.Renderer(m, 32, 32).close()
-        return True
-    except Exception:
-        return False
-
-
-needs_gl = pytest.mark.skipif(not egl_works(), reason="no offscreen OpenGL (install libegl1 libegl-mesa0 libgl1-mesa-dri)")
+    except Exception as e:  # the renderer raises several types, all with a message
+        pytest.fail(
+            f"offscreen rendering with MUJOCO_GL={os.environ.get('MUJOCO_GL')} failed: {e!r}; "
+            "install libegl1 libegl-mesa0 libgl1-mesa-dri (Debian), as .ci/run does"
+        )
 
 
 def write_recording(path, poses):
@@ -45,8 +49,7 @@ def write_recording(path, poses):
         w.finish()
 
 
-@needs_gl
-def test_a_strip_shows_each_recorded_pose(tmp_path):
+def test_a_strip_shows_each_recorded_pose(tmp_path, offscreen_gl):
     lying = (0.06, [-0.55, 1.15, -2.75, 0.55, 1.15, -2.75] * 2)
     standing = (0.36, [0.0, 0.8, -1.5] * 4)
     rec = tmp_path / "run.mcap"
@@ -55,8 +58,9 @@ def test_a_strip_shows_each_recorded_pose(tmp_path):
     out = subprocess.run(
         [sys.executable, str(ROOT / "tools" / "render.py"), str(rec), "--scene-xml", str(MODEL),
          "--strip", str(strip), "--frames", "2", "--width", "160", "--height", "120"],
-        capture_output=True, text=True, check=True,
+        capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
     )
+    assert out.returncode == 0, out.stderr
     assert str(strip) in out.stdout
     img = np.asarray(Image.open(strip).convert("L"), dtype=float)
     assert img.shape == (120, 320)
@@ -71,7 +75,7 @@ def test_a_recording_without_truth_is_refused(tmp_path):
     out = subprocess.run(
         [sys.executable, str(ROOT / "tools" / "render.py"), str(rec), "--scene-xml", str(MODEL),
          "--strip", str(tmp_path / "x.png")],
-        capture_output=True, text=True,
+        capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
     )
     assert out.returncode != 0
     assert "no /himha/truth messages" in out.stderr
