@@ -2,11 +2,15 @@
 //! controller does not notice: real UDP sockets on 127.0.0.1, real iceoryx2, real zenoh on
 //! loopback (no scouting). The assertions are about order and equality, not microseconds.
 
+mod common;
+
 use std::net::{SocketAddr, TcpListener, UdpSocket};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+use common::{SERVICE_TEST_BOUND, ServiceThread, bound, doing, join_within, test_name};
 
 use himha::config::Config;
 use himha::control::rt::{LoopState, RtLoop, monotonic_ns};
@@ -17,8 +21,8 @@ use himha::ipc::service as ipcsvc;
 use himha::ipc::types::{LocoState, StateArrival};
 use himha::ipc::wake::{self, Wake};
 use himha::link::cdr::Imu;
-use himha::link::utc_now_ns;
 use himha::link::zconf;
+use himha::link::{LinkError, utc_now_ns};
 use himha::policy::OnnxPolicy;
 use himha::robot::udp::RobotLink;
 use himha::robot::wire::{LOWCMD_LEN, LOWSTATE_LEN, LowState};
@@ -27,6 +31,21 @@ use zenoh::Wait;
 /// Whether a datagram is ready on the link's socket within `timeout`.
 fn readable(link: &RobotLink, timeout: Duration) -> bool {
     wake::wait_readable(&[link.fd()], timeout).unwrap()[0]
+}
+
+/// How long a zenoh session on loopback may take to open or close on a loaded machine.
+const ZENOH_TIMEOUT: Duration = Duration::from_secs(15);
+/// How long the link, the service and the robot may take to end once their stop flag is set.
+const STOP_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// `f()` on a thread of its own, waited for at most `timeout` (a zenoh call that may block).
+fn within<T: Send + 'static>(
+    timeout: Duration,
+    what: &str,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> T {
+    doing(&test_name(), what);
+    join_within(std::thread::spawn(f), timeout, what, String::new)
 }
 
 fn repo() -> PathBuf {
@@ -131,6 +150,8 @@ impl Side {
 
 #[test]
 fn reading_the_answer_between_ticks_changes_no_command() {
+    // Each robot read waits at most 10 s; the whole test, 600 ticks, far less than this.
+    let _bound = bound(SERVICE_TEST_BOUND);
     let mut cfg = Config {
         base_dir: repo().join("config"),
         ..Config::default()
@@ -231,13 +252,12 @@ fn reading_the_answer_between_ticks_changes_no_command() {
 }
 
 /// A robot on 127.0.0.1 that answers the n-th command with state n and notes when it got each
-/// command and sent each answer (UTC ns, indexed by n).
+/// command and sent each answer (UTC ns, indexed by n). Dropping it stops its thread (bounded).
 struct NumberedRobot {
     addr: SocketAddr,
     sent_utc_ns: Arc<Vec<AtomicU64>>,
     command_utc_ns: Arc<Vec<AtomicU64>>,
-    stop: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
+    _thread: ServiceThread<()>,
 }
 
 const FRAMES: usize = 1 << 14;
@@ -253,16 +273,17 @@ impl NumberedRobot {
         let stop = Arc::new(AtomicBool::new(false));
         let addr = socket.local_addr().unwrap();
         let thread = {
-            let (sent, cmd, stop) = (
+            let (sent, cmd, flag) = (
                 Arc::clone(&sent_utc_ns),
                 Arc::clone(&command_utc_ns),
                 Arc::clone(&stop),
             );
-            std::thread::spawn(move || {
+            // It reads with a 50 ms timeout, so it sees its stop flag that often.
+            ServiceThread::spawn("the numbered robot", stop, move || {
                 let mut buf = [0u8; 2048];
                 let mut frame = [0u8; LOWSTATE_LEN];
                 let mut n = 0usize;
-                while !stop.load(Ordering::Relaxed) && n + 1 < FRAMES {
+                while !flag.load(Ordering::Relaxed) && n + 1 < FRAMES {
                     let Ok((_, from)) = socket.recv_from(&mut buf) else {
                         continue;
                     };
@@ -280,30 +301,15 @@ impl NumberedRobot {
             addr,
             sent_utc_ns,
             command_utc_ns,
-            stop,
-            thread: Some(thread),
-        }
-    }
-}
-
-impl Drop for NumberedRobot {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
+            _thread: thread,
         }
     }
 }
 
 #[test]
 fn the_uav_gets_each_state_before_the_next_tick_stamped_with_its_arrival() {
+    let _bound = bound(SERVICE_TEST_BOUND);
     static N: AtomicUsize = AtomicUsize::new(0);
-    // A free loopback port for the link (bound once, then released for zenoh).
-    let port = TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
     let mut cfg = Config::load(&repo().join("config/stub.toml")).unwrap();
     cfg.ipc.instance = format!(
         "arrival-{}-{}",
@@ -316,13 +322,13 @@ fn the_uav_gets_each_state_before_the_next_tick_stamped_with_its_arrival() {
     cfg.control_loop.policy_decimation = 1;
     cfg.safety.silence_timeout_ms = 1000.0;
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();
-    cfg.link.listen = vec![format!("tcp/127.0.0.1:{port}")];
     cfg.link.connect = Vec::new();
     cfg.link.publish_always = true;
     cfg.link.publish_rate_hz = 200.0;
     let robot = NumberedRobot::spawn();
     cfg.robot.address = robot.addr;
 
+    // Dropped (a failed test), each thread gets its stop flag set.
     let stop = Arc::new(AtomicBool::new(false));
     let service = {
         let cfg = cfg.clone();
@@ -331,14 +337,16 @@ fn the_uav_gets_each_state_before_the_next_tick_stamped_with_its_arrival() {
             duration: Some(Duration::from_secs(120)),
             stop: Arc::clone(&stop),
         };
-        std::thread::spawn(move || run_service(&cfg, opts))
+        ServiceThread::spawn("the service", stop, move || run_service(&cfg, opts))
     };
-    let stop_link = Arc::new(AtomicBool::new(false));
-    let link = himha::link::spawn(&cfg.link, &cfg.ipc.instance, Arc::clone(&stop_link)).unwrap();
+    let (link, endpoint) = link_on_free_port(&cfg);
 
     // The UAV: its own session, connecting to the link over loopback, no scouting.
-    let zc = zconf::connect_only(&[format!("tcp/127.0.0.1:{port}")]).unwrap();
-    let session = zenoh::open(zc).wait().unwrap();
+    let zc = zconf::connect_only(std::slice::from_ref(&endpoint)).unwrap();
+    let session = within(ZENOH_TIMEOUT, "the UAV's session to open", move || {
+        zenoh::open(zc).wait()
+    })
+    .unwrap();
     // (frame number, header stamp, received at), UTC ns.
     let got: Arc<Mutex<Vec<(usize, u64, u64)>>> = Arc::default();
     let sub = {
@@ -359,6 +367,7 @@ fn the_uav_gets_each_state_before_the_next_tick_stamped_with_its_arrival() {
     // The service's own record of each state's stamp, from its state topic.
     let node = ipcsvc::node(&cfg.ipc.instance, "arrival_test").unwrap();
     let t0 = Instant::now();
+    doing(&test_name(), "the service's state topic");
     let states = loop {
         match ipcsvc::state_subscriber(&node, &cfg.ipc.instance, 512) {
             Ok(s) => break s,
@@ -369,6 +378,7 @@ fn the_uav_gets_each_state_before_the_next_tick_stamped_with_its_arrival() {
         }
     };
     let mut stamp_of = std::collections::HashMap::new();
+    doing(&test_name(), "150 Imu messages");
     let t0 = Instant::now();
     while got.lock().unwrap().len() < 150 && t0.elapsed() < Duration::from_secs(60) {
         while let Ok(Some(s)) = states.receive() {
@@ -381,11 +391,12 @@ fn the_uav_gets_each_state_before_the_next_tick_stamped_with_its_arrival() {
     while let Ok(Some(s)) = states.receive() {
         stamp_of.insert(s.robot_tick as usize, s.state_utc_ns);
     }
-    stop_link.store(true, Ordering::Relaxed);
-    link.join().unwrap();
-    stop.store(true, Ordering::Relaxed);
-    service.join().unwrap().unwrap();
-    let _ = session.close().wait();
+    link.stop(STOP_TIMEOUT);
+    service.stop(STOP_TIMEOUT).unwrap();
+    within(ZENOH_TIMEOUT, "the UAV's session to close", move || {
+        session.close().wait()
+    })
+    .unwrap();
 
     let got = got.lock().unwrap().clone();
     assert!(got.len() >= 100, "{} Imu messages", got.len());
@@ -423,4 +434,43 @@ fn the_uav_gets_each_state_before_the_next_tick_stamped_with_its_arrival() {
         "{before_next_tick} of {} Imu messages before the next tick",
         got.len()
     );
+}
+
+/// The link on `cfg`'s settings, listening on a free loopback TCP port; its endpoint. The link
+/// does not say which port a `:0` listener got, so the port is picked first (bound, released):
+/// another process would have to take this very port in between, and then the link's session
+/// fails to open and another port is tried.
+fn link_on_free_port(cfg: &Config) -> (ServiceThread<himha::link::LinkReport>, String) {
+    const TRIES: usize = 5;
+    for attempt in 1..=TRIES {
+        let port = TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let mut link_cfg = cfg.link.clone();
+        link_cfg.listen = vec![endpoint.clone()];
+        let stop = Arc::new(AtomicBool::new(false));
+        let (instance, flag) = (cfg.ipc.instance.clone(), Arc::clone(&stop));
+        // In peer mode `spawn` opens the zenoh session before it returns.
+        let spawned = within(ZENOH_TIMEOUT, "the link to open its session", move || {
+            himha::link::spawn(&link_cfg, &instance, flag)
+        });
+        match spawned {
+            Ok(h) => {
+                let link =
+                    ServiceThread::spawn("the UAV link thread", stop, move || match h.join() {
+                        Ok(r) => r,
+                        Err(p) => std::panic::resume_unwind(p),
+                    });
+                return (link, endpoint);
+            }
+            Err(LinkError::Open(e)) if attempt < TRIES => {
+                eprintln!("the link could not listen on {endpoint} ({e}); another port")
+            }
+            Err(e) => panic!("the link on {endpoint}: {e}"),
+        }
+    }
+    unreachable!()
 }
