@@ -2,6 +2,8 @@
 //! converges, and every injected fault is counted while the last good state is kept, on the
 //! stub and on the MuJoCo plant alike (one server), and a command latency holds commands back.
 
+mod common;
+
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
@@ -11,6 +13,10 @@ use himha::robot::udp::RobotLink;
 use himha::robot::wire::{LOWCMD_LEN, LowCmd, MotorCmd};
 
 const DEFAULT_POSE: [f32; 3] = [0.0, 0.8, -1.5];
+
+/// Each test's limit: its waits are bounded one by one, but a plant's thread is joined when
+/// the plant is dropped; past this the binary says so and exits instead of hanging.
+const PLANT_TEST_BOUND: Duration = Duration::from_secs(120);
 
 fn loopback() -> SocketAddr {
     "127.0.0.1:0".parse().unwrap()
@@ -73,6 +79,7 @@ fn exchange(link: &mut RobotLink, frame: &[u8; LOWCMD_LEN], ticks: u32) {
 
 #[test]
 fn motor_side_gains_bring_the_joints_to_the_commanded_pose() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     let (plant, mut link) = setup();
     let frame = hold_pose_frame();
     exchange(&mut link, &frame, 1500);
@@ -112,6 +119,7 @@ fn every_reply(f: impl FnOnce(&mut FaultConfig)) -> FaultConfig {
 
 #[test]
 fn corrupted_crc_is_counted_and_the_last_good_state_kept() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     let (link, good_tick, _p) = with_fault(every_reply(|f| f.corrupt_crc_probability = 1.0));
     assert!(link.stats().bad_crc >= 150, "{:?}", link.stats());
     let kept = link.latest().unwrap().tick;
@@ -123,6 +131,7 @@ fn corrupted_crc_is_counted_and_the_last_good_state_kept() {
 
 #[test]
 fn truncated_frames_are_counted_as_wrong_length() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     let (link, good_tick, _p) = with_fault(every_reply(|f| f.truncate_probability = 1.0));
     assert!(link.stats().wrong_length >= 150, "{:?}", link.stats());
     assert!(link.latest().unwrap().tick < good_tick + 50);
@@ -130,6 +139,7 @@ fn truncated_frames_are_counted_as_wrong_length() {
 
 #[test]
 fn nan_in_a_field_is_counted_and_never_becomes_the_state() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     let (link, _, _p) = with_fault(every_reply(|f| f.nan_probability = 1.0));
     assert!(link.stats().non_finite >= 150, "{:?}", link.stats());
     assert!(link.latest().unwrap().is_finite());
@@ -137,6 +147,7 @@ fn nan_in_a_field_is_counted_and_never_becomes_the_state() {
 
 #[test]
 fn old_firmware_frames_are_recognised_by_name() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     let (link, _, _p) = with_fault(every_reply(|f| f.old_firmware_probability = 1.0));
     assert!(link.stats().old_firmware >= 150, "{:?}", link.stats());
     let e = link.last_error().unwrap().to_string();
@@ -145,6 +156,7 @@ fn old_firmware_frames_are_recognised_by_name() {
 
 #[test]
 fn random_and_burst_losses_show_as_missing_replies() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     let (link, _, plant) = with_fault(every_reply(|f| {
         f.loss_probability = 0.3;
         f.burst_every = 20;
@@ -162,6 +174,7 @@ fn random_and_burst_losses_show_as_missing_replies() {
 
 #[test]
 fn a_silent_robot_sends_nothing_for_the_configured_time() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     let (plant, mut link) = setup();
     let frame = hold_pose_frame();
     plant.set_faults(every_reply(|f| {
@@ -180,6 +193,7 @@ fn a_silent_robot_sends_nothing_for_the_configured_time() {
 
 #[test]
 fn extra_delay_holds_each_reply_back() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     let (plant, mut link) = setup();
     plant.set_faults(every_reply(|f| f.extra_delay_ms = 30.0));
     let frame = hold_pose_frame();
@@ -198,6 +212,7 @@ fn extra_delay_holds_each_reply_back() {
 
 #[test]
 fn garbage_from_the_robot_address_never_panics_the_link() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     // A socket bound where the "robot" is, sending junk of every length.
     let robot = std::net::UdpSocket::bind(loopback()).unwrap();
     let mut link = RobotLink::open(loopback(), robot.local_addr().unwrap()).unwrap();
@@ -220,6 +235,7 @@ fn garbage_from_the_robot_address_never_panics_the_link() {
 
 #[test]
 fn a_quaternion_far_from_unit_length_is_refused_and_counted() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     use himha::robot::udp::Implausible;
     use himha::robot::wire::{LOWSTATE_LEN, LowState};
     // A hand-made robot: a plain UDP socket sending well-formed frames (CRC fine).
@@ -264,6 +280,7 @@ fn a_quaternion_far_from_unit_length_is_refused_and_counted() {
 
 #[test]
 fn the_mujoco_plant_goes_through_the_same_fault_injection() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     let p = Physics::Mujoco;
     let (link, good, _p) = with_fault_on(p, every_reply(|f| f.corrupt_crc_probability = 1.0));
     assert!(link.stats().bad_crc >= 150, "{:?}", link.stats());
@@ -350,6 +367,7 @@ fn time_to_torque(link: &mut RobotLink) -> Duration {
 
 #[test]
 fn a_command_latency_holds_commands_back_on_both_plants() {
+    let _bound = common::bound(PLANT_TEST_BOUND);
     for physics in [Physics::Stub, Physics::Mujoco] {
         let (_p, mut link) = setup_with(physics, &PlantConfig::default());
         let prompt = time_to_torque(&mut link);
