@@ -60,36 +60,43 @@ fn live() -> std::sync::MutexGuard<'static, Vec<(u32, String)>> {
 pub struct Proc {
     child: Option<Child>,
     what: String,
-    stdout: Option<JoinHandle<Vec<u8>>>,
-    stderr: Option<JoinHandle<Vec<u8>>>,
+    stdout: Option<JoinHandle<()>>,
+    stderr: Option<JoinHandle<()>>,
+    /// What it has printed so far on each stream, for a diagnosis while it runs.
+    printed: [Arc<Mutex<Vec<u8>>>; 2],
     /// Each line of standard output as it is printed.
     lines: Option<mpsc::Receiver<String>>,
 }
 
-/// Reads `r` to its end on a thread; each complete line also goes to `tx`.
+/// Reads `r` to its end on a thread into `into`; each complete line also goes to `tx`.
 fn drain(
     r: Option<impl Read + Send + 'static>,
+    into: &Arc<Mutex<Vec<u8>>>,
     tx: Option<mpsc::Sender<String>>,
-) -> Option<JoinHandle<Vec<u8>>> {
+) -> Option<JoinHandle<()>> {
+    let into = Arc::clone(into);
     r.map(|mut r| {
         std::thread::spawn(move || {
-            let mut v = Vec::new();
             let mut buf = [0u8; 4096];
-            let mut line_start = 0;
+            let mut line = Vec::new();
             while let Ok(n) = r.read(&mut buf) {
                 if n == 0 {
                     break;
                 }
-                v.extend_from_slice(&buf[..n]);
-                while let Some(k) = v[line_start..].iter().position(|&b| b == b'\n') {
-                    if let Some(tx) = &tx {
-                        let line = String::from_utf8_lossy(&v[line_start..line_start + k]);
-                        let _ = tx.send(line.into_owned());
+                into.lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .extend_from_slice(&buf[..n]);
+                for &b in &buf[..n] {
+                    if b != b'\n' {
+                        line.push(b);
+                    } else if let Some(tx) = &tx {
+                        let _ = tx.send(String::from_utf8_lossy(&line).into_owned());
+                        line.clear();
+                    } else {
+                        line.clear();
                     }
-                    line_start += k + 1;
                 }
             }
-            v
         })
     })
 }
@@ -112,9 +119,11 @@ impl Proc {
             .unwrap_or_else(|e| panic!("cannot start {what}: {e}"));
         live().push((child.id(), what.clone()));
         let (tx, rx) = mpsc::channel();
+        let printed = [Arc::default(), Arc::default()];
         Proc {
-            stdout: drain(child.stdout.take(), Some(tx)),
-            stderr: drain(child.stderr.take(), None),
+            stdout: drain(child.stdout.take(), &printed[0], Some(tx)),
+            stderr: drain(child.stderr.take(), &printed[1], None),
+            printed,
             lines: Some(rx),
             child: Some(child),
             what,
@@ -151,6 +160,24 @@ impl Proc {
 
     pub fn what(&self) -> &str {
         &self.what
+    }
+
+    /// The last `lines` lines it printed so far, both streams, for a diagnosis.
+    pub fn tail(&self, lines: usize) -> String {
+        let mut text = String::new();
+        for (name, p) in ["stdout", "stderr"].iter().zip(&self.printed) {
+            let b = p.lock().unwrap_or_else(|e| e.into_inner());
+            let s = String::from_utf8_lossy(&b);
+            let v: Vec<&str> = s.lines().collect();
+            let from = v.len().saturating_sub(lines);
+            text += &format!(
+                "\n  --- {} {name}, last {} lines:\n  {}",
+                self.what,
+                v.len() - from,
+                v[from..].join("\n  ")
+            );
+        }
+        text
     }
 
     /// Whether it has exited (and its status, reaped).
@@ -219,14 +246,20 @@ impl Proc {
             (None, None) => ExitStatus::default(),
         };
         live().retain(|(p, _)| *p != id);
-        let read = |h: Option<JoinHandle<Vec<u8>>>| {
-            h.map(|h| join_within(h, Duration::from_secs(10), "an output reader", String::new))
-                .unwrap_or_default()
-        };
+        for h in [self.stdout.take(), self.stderr.take()]
+            .into_iter()
+            .flatten()
+        {
+            join_within(h, Duration::from_secs(10), "an output reader", String::new);
+        }
+        let [out, err] = self
+            .printed
+            .each_ref()
+            .map(|p| std::mem::take(&mut *p.lock().unwrap_or_else(|e| e.into_inner())));
         Output {
             status,
-            stdout: read(self.stdout.take()),
-            stderr: read(self.stderr.take()),
+            stdout: out,
+            stderr: err,
         }
     }
 }
@@ -492,10 +525,12 @@ impl Running {
         let start = Instant::now();
         while !cond() {
             if start.elapsed() >= timeout {
+                let status = self.cli(&["status", "--json"]);
                 panic!(
-                    "timed out after {timeout:?} waiting for {what}; {}; status: {:?}{}",
+                    "timed out after {timeout:?} waiting for {what}; himha status said: {}{}; {}{}",
+                    String::from_utf8_lossy(&status.stdout),
+                    String::from_utf8_lossy(&status.stderr),
                     self.liveness(),
-                    self.status(),
                     context()
                 );
             }
@@ -509,11 +544,8 @@ impl Running {
             Some(c) => {
                 // SAFETY: kill(2) with signal 0 only checks that the process exists.
                 let alive = unsafe { libc::kill(c.id() as i32, 0) } == 0;
-                if alive {
-                    format!("{} is running", c.what())
-                } else {
-                    format!("{} has EXITED", c.what())
-                }
+                let state = if alive { "is running" } else { "has EXITED" };
+                format!("{} {state}{}", c.what(), c.tail(12))
             }
             None => "the service was terminated".to_owned(),
         }
