@@ -233,7 +233,16 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
             true,
         )
     };
-    let scale = (duration / 14.0).min(1.0);
+    // The script's scaled steps take 8.7 s at scale 1, its stand-up `stand_s` + 0.3 s more,
+    // and the sit must begin half a second before the service ends: the scale fits the script
+    // into what is left of the run once the robot answers.
+    let left_s = duration - start.elapsed().as_secs_f64();
+    let scale = ((left_s - stand_s - 0.8) / 8.7).min(1.0);
+    anyhow::ensure!(
+        scale >= 0.2,
+        "--duration {duration} is too short for the demo (it needs about {:.1} s once the robot answers)",
+        0.2 * 8.7 + stand_s + 0.8
+    );
     at(0.5 * scale);
     say(kind::STAND, [0.0; 4])?;
     let walk_at = 0.5 * scale + stand_s + 0.3;
