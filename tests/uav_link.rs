@@ -305,14 +305,17 @@ impl Observer {
 
 fn describe(s: &LocoState) -> String {
     format!(
-        "mode {} D={} lease_valid={} lease_expired={} obs[45]={} command {:?} trip {}",
+        "mode {} D={} lease_valid={} lease_expired={} obs[45]={} command {:?} trip {} \
+         (joint {}, value {})",
         Mode::from_u8(s.mode).map_or("?", |m| m.name()),
         s.docking,
         s.lease_valid,
         s.lease_expired,
         s.obs[45],
         s.command,
-        s.trip_cause
+        s.trip_cause,
+        s.trip_joint,
+        s.trip_value
     )
 }
 
