@@ -1080,8 +1080,17 @@ fn only_the_paired_uav_may_request_docking_over_mutual_tls() {
         !sees_subscriber(&rogue, REQUEST_KEY, Duration::from_millis(500)),
         "the rogue sees the link's request subscriber"
     );
-    // Neither the plain peer nor the stranger has a session.
+    // Neither the plain peer nor the stranger has a session: both reached the link's TLS
+    // listener and were refused there.
     assert!(plain.peers().is_empty(), "the plain tcp peer connected");
+    wait_logged(
+        "the link to refuse the plain tcp peer",
+        Duration::from_secs(5),
+        &[
+            "zenoh_link_tls",
+            "corrupt message of type InvalidContentType",
+        ],
+    );
     assert!(stranger.peers().is_empty(), "the stranger connected");
     wait_logged(
         "the link to refuse the stranger's certificate",
