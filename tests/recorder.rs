@@ -50,6 +50,10 @@ fn config(instance: &str, plant: &PlantHandle) -> Config {
     // A shared VM can stall a thread for tens of ms: a generous timeout keeps the run out of Damping.
     cfg.safety.silence_timeout_ms = 400.0;
     cfg.modes.stand_duration_s = 0.5;
+    // The motors close the loop on the targets: a loop held back by a loaded machine (stalls of
+    // 100-200 ms seen with two suites at once) leaves no stale torque on the stub's legs to
+    // drive them into a joint limit. These tests are about the recording, not the host PD.
+    cfg.policy.pd = himha::config::PdMode::Motor;
     cfg.record.chunk_interval_s = 0.2;
     cfg.validate().unwrap();
     cfg
