@@ -920,6 +920,10 @@ impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for ZenohLog {
         }
         let mut text = Text(String::new());
         e.record(&mut text);
+        // The access control's routine grants (one per message sent) are never looked for.
+        if text.0.contains(" is authorized ") {
+            return;
+        }
         let m = e.metadata();
         let line = format!("{} {}: {}", m.level(), m.target(), text.0);
         ZENOH_LOG.lock().unwrap().push(line);
@@ -965,18 +969,16 @@ fn wait_logged(what: &str, timeout: Duration, parts: &[&str]) -> String {
             return l;
         }
         if t0.elapsed() > timeout {
-            // Newest first, without the routine "is authorized" decisions.
             let tail: Vec<String> = ZENOH_LOG
                 .lock()
                 .unwrap()
                 .iter()
                 .rev()
-                .filter(|l| !l.contains(" is authorized "))
                 .take(30)
                 .cloned()
                 .collect();
             panic!(
-                "no zenoh log line with {parts:?} ({what}) in {timeout:?}; the last ones, newest first: {tail:#?}"
+                "no zenoh log line with {parts:?} ({what}) in {timeout:?}; the last ones (newest first, grants left out): {tail:#?}"
             );
         }
         std::thread::sleep(Duration::from_millis(10));
