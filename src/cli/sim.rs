@@ -243,9 +243,27 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
         "--duration {duration} is too short for the demo (it needs about {:.1} s once the robot answers)",
         0.2 * 8.7 + stand_s + 0.8
     );
+    // A ramp counts the loop's ticks, so a loaded machine that skips periods makes it longer
+    // than planned: the script waits for it (a walk or a sit is refused until it is done).
+    let ramp_done = |limit_s: f64| -> Result<()> {
+        let until = Instant::now() + Duration::from_secs_f64(limit_s);
+        loop {
+            let s = ipcsvc::latest_state(instance, Duration::from_millis(500))?;
+            if s.ramp_done != 0 && s.mode == Mode::StandUp as u8 {
+                return Ok(());
+            }
+            anyhow::ensure!(
+                Instant::now() < until,
+                "the stand-up ramp had not finished {limit_s:.1} s after it began (mode {:?})",
+                Mode::from_u8(s.mode)
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
     at(0.5 * scale);
     say(kind::STAND, [0.0; 4])?;
-    let walk_at = 0.5 * scale + stand_s + 0.3;
+    ramp_done(stand_s + 10.0)?;
+    let walk_at = (0.5 * scale + stand_s).max(t0.elapsed().as_secs_f64()) + 0.3;
     let dock_at = walk_at + 2.5 * scale;
     let dock_off_at = dock_at + 4.0 * scale;
     let walk_until = dock_off_at + 0.5 * scale;
@@ -288,6 +306,7 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
     // walking robot over.
     at(walk_until + 0.2 * scale);
     say(kind::STAND, [0.0; 4])?;
+    ramp_done(10.0)?;
     at(walk_until + 1.2 * scale);
     say(kind::SIT, [0.0; 4])?;
     Ok(())
