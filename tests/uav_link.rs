@@ -99,6 +99,10 @@ fn test_config(listen: &str) -> Config {
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();
     cfg.modes.stand_duration_s = 0.5;
     cfg.safety.silence_timeout_ms = 400.0;
+    // The motors close the loop on the targets: a loop held back by a loaded machine leaves no
+    // stale host-PD torque on the stub's legs to drive them into a joint-limit trip (seen here
+    // with two suites at once: Damping, trip 3, a calf or thigh at its stop).
+    cfg.policy.pd = himha::config::PdMode::Motor;
     cfg.link.enabled = true;
     cfg.link.mode = "peer".into();
     cfg.link.listen = vec![listen.to_owned()];
