@@ -527,18 +527,41 @@ fn docking_over_zenoh_streams_at_rate_and_the_lease_holds_the_posture() {
     assert_eq!(s.lease_valid, 1);
     assert!((s.command[0] - 0.2).abs() < 1e-6, "{}", describe(&s));
 
-    // The rate, over a 2 s window after the stream settled.
+    // The rate, over a 2 s window after the stream settled. Never above it; and the cadence,
+    // from the link's own send stamps, is the period: a loaded machine holds the link thread
+    // back now and then (missed slots are skipped, not caught up), which leaves a few long gaps
+    // and fewer messages (69 of 100 seen with two suites at once, load 12 on 2 cores), but
+    // not a different median interval.
     std::thread::sleep(Duration::from_millis(300));
     let a = Instant::now();
     std::thread::sleep(Duration::from_secs(2));
     let b = Instant::now();
-    let n_imu = uav.imu.count_between(a, b);
-    let n_vel = uav.velocity.count_between(a, b);
     let expected = 2.0 * cfg.link.publish_rate_hz as f64;
-    for (key, n) in [(IMU_KEY, n_imu), (VELOCITY_KEY, n_vel)] {
+    let period_s = 1.0 / cfg.link.publish_rate_hz as f64;
+    for (key, inbox) in [(IMU_KEY, &uav.imu), (VELOCITY_KEY, &uav.velocity)] {
+        let n = inbox.count_between(a, b);
         assert!(
-            (n as f64 - expected).abs() <= 0.2 * expected,
-            "{key}: {n} messages in 2 s, expected {expected} ± 20%"
+            n as f64 <= 1.2 * expected && n as f64 >= 0.5 * expected,
+            "{key}: {n} messages in 2 s, expected {expected} (at most 20% more, at least half)"
+        );
+        let mut gaps_s: Vec<f64> = inbox
+            .all()
+            .iter()
+            .filter(|g| g.at >= a && g.at < b)
+            .map(|g| {
+                parse_attachment(g.attachment.as_deref().unwrap())
+                    .unwrap()
+                    .1
+            })
+            .collect::<Vec<u64>>()
+            .windows(2)
+            .map(|w| w[1].saturating_sub(w[0]) as f64 * 1e-9)
+            .collect();
+        gaps_s.sort_by(f64::total_cmp);
+        let median_s = gaps_s[gaps_s.len() / 2];
+        assert!(
+            (median_s - period_s).abs() <= 0.1 * period_s,
+            "{key}: median interval {median_s} s, period {period_s} s"
         );
     }
     let st = uav
