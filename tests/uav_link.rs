@@ -100,8 +100,9 @@ fn test_config(listen: &str) -> Config {
     cfg.modes.stand_duration_s = 0.5;
     cfg.safety.silence_timeout_ms = 400.0;
     // The motors close the loop on the targets: a loop held back by a loaded machine leaves no
-    // stale host-PD torque on the stub's legs to drive them into a joint-limit trip (seen here
-    // with two suites at once: Damping, trip 3, a calf or thigh at its stop).
+    // stale host-PD torque on the stub's legs. It does not stop every trip: under load the
+    // random test network still sends a calf to its stop at the walk's start now and then
+    // (Damping, trip 3, joint 2, seen with two suites at once).
     cfg.policy.pd = himha::config::PdMode::Motor;
     cfg.link.enabled = true;
     cfg.link.mode = "peer".into();
