@@ -102,7 +102,8 @@ fn test_config(listen: &str) -> Config {
     // calf still at its hanging pose near the stop, and the first check after it tripped
     // (Damping, trip 3, joint 2 at -0.687 rad, the target at -1.24).
     cfg.modes.stand_duration_s = 2.0;
-    cfg.safety.silence_timeout_ms = 400.0;
+    // Two suites at once on two cores held the plant back 401 ms (a silence trip at 400).
+    cfg.safety.silence_timeout_ms = 1000.0;
     // The motors close the loop on the targets: a loop held back by a loaded machine leaves no
     // stale host-PD torque on the stub's legs.
     cfg.policy.pd = himha::config::PdMode::Motor;
