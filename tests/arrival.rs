@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::{SERVICE_TEST_BOUND, ServiceThread, bound, doing, join_within, test_name};
+use common::{SERVICE_TEST_BOUND, ServiceThread, bound, doing, test_name, within};
 
 use himha::config::Config;
 use himha::control::rt::{LoopState, RtLoop, monotonic_ns};
@@ -37,16 +37,6 @@ fn readable(link: &RobotLink, timeout: Duration) -> bool {
 const ZENOH_TIMEOUT: Duration = Duration::from_secs(15);
 /// How long the link, the service and the robot may take to end once their stop flag is set.
 const STOP_TIMEOUT: Duration = Duration::from_secs(10);
-
-/// `f()` on a thread of its own, waited for at most `timeout` (a zenoh call that may block).
-fn within<T: Send + 'static>(
-    timeout: Duration,
-    what: &str,
-    f: impl FnOnce() -> T + Send + 'static,
-) -> T {
-    doing(&test_name(), what);
-    join_within(std::thread::spawn(f), timeout, what, String::new)
-}
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

@@ -12,8 +12,8 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, Once};
 use std::time::{Duration, Instant};
 
-use common::{Proc, SERVICE_TEST_BOUND, ServiceThread, bound, doing, join_within};
-use common::{output_within, test_name};
+use common::{Proc, SERVICE_TEST_BOUND, ServiceThread, bound, doing};
+use common::{output_within, test_name, within};
 use himha::config::Config;
 use himha::control::Mode;
 use himha::control::service::{RunSummary, ServiceError, ServiceOptions, run_service};
@@ -70,17 +70,6 @@ fn free_port() -> u16 {
 
 /// How many ports a listener tries before the test gives up.
 const PORT_TRIES: usize = 5;
-
-/// `f()` on a thread of its own, waited for at most `timeout`: a zenoh call that may block
-/// (opening, closing a session) cannot hold the test. Past the bound the test fails with `what`.
-fn within<T: Send + 'static>(
-    timeout: Duration,
-    what: &str,
-    f: impl FnOnce() -> T + Send + 'static,
-) -> T {
-    doing(&test_name(), what);
-    join_within(std::thread::spawn(f), timeout, what, String::new)
-}
 
 fn open_session(cfg: zenoh::Config, what: &str) -> zenoh::Result<zenoh::Session> {
     within(ZENOH_TIMEOUT, what, move || zenoh::open(cfg).wait())

@@ -305,6 +305,17 @@ pub fn join_within<T>(
     }
 }
 
+/// `f()` on a thread of its own, waited for at most `timeout`: a call that may block (opening
+/// or closing a zenoh session) cannot hold the test. Past the bound the test fails with `what`.
+pub fn within<T: Send + 'static>(
+    timeout: Duration,
+    what: &str,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> T {
+    doing(&test_name(), what);
+    join_within(std::thread::spawn(f), timeout, what, String::new)
+}
+
 /// A thread running a service (or any loop that ends when its stop flag is set), in this
 /// process. Dropping it sets the flag and waits up to 10 s for the end, so a test that fails
 /// stops what it started instead of hanging in a join.
