@@ -77,12 +77,41 @@ fn exchange(link: &mut RobotLink, frame: &[u8; LOWCMD_LEN], ticks: u32) {
     link.poll();
 }
 
+/// Waits (at most 10 s) until the plant has taken no new command for 50 ms and the link has
+/// read every reply the plant sent. Counts taken after it do not depend on how far behind a
+/// loaded machine left the plant's thread or the replies. (A plant thread held back long
+/// enough lets its socket's receive buffer fill, and the kernel drops the commands beyond it:
+/// which is why the fault tests count against the replies the plant sent, not the commands
+/// the link sent.)
+fn settle(link: &mut RobotLink, plant: &PlantHandle) {
+    let start = Instant::now();
+    let (mut last, mut since) = (u64::MAX, Instant::now());
+    loop {
+        link.poll();
+        let p = plant.status();
+        if p.commands != last {
+            (last, since) = (p.commands, Instant::now());
+        }
+        if since.elapsed() > Duration::from_millis(50) && link.stats().datagrams >= p.replies {
+            return;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "in 10 s the link read {} of the plant's {} replies",
+            link.stats().datagrams,
+            p.replies
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
 #[test]
 fn motor_side_gains_bring_the_joints_to_the_commanded_pose() {
     let _bound = common::bound(PLANT_TEST_BOUND);
     let (plant, mut link) = setup();
     let frame = hold_pose_frame();
     exchange(&mut link, &frame, 1500);
+    settle(&mut link, &plant);
     let st = link.latest().expect("the plant answered");
     for i in 0..12 {
         let err = st.motors[i].q_rad - DEFAULT_POSE[i % 3];
@@ -95,20 +124,55 @@ fn motor_side_gains_bring_the_joints_to_the_commanded_pose() {
     assert!(ps.commands >= 1500);
 }
 
-/// Runs 200 good exchanges, then `faults` for 200 more, and returns the link.
-fn with_fault(faults: FaultConfig) -> (RobotLink, u32, PlantHandle) {
+/// What a run with a fault injected gave.
+struct Faulted {
+    link: RobotLink,
+    /// The robot tick of the last good state before the fault.
+    good_tick: u32,
+    plant: PlantHandle,
+    /// Replies the plant sent while the fault was in force, and replies it dropped.
+    replies: u64,
+    dropped: u64,
+}
+
+impl Faulted {
+    /// `count` is at least 90 % of the replies sent under the fault (a few went out before
+    /// the plant took the fault), and there were at least 20.
+    fn all_counted(&self, count: u64, what: &str) {
+        assert!(self.replies >= 20, "{what}: only {} replies", self.replies);
+        assert!(
+            count * 10 >= self.replies * 9,
+            "{what}: {count} of {} replies counted: {:?}",
+            self.replies,
+            self.link.stats()
+        );
+    }
+}
+
+/// Runs 200 good exchanges, then `faults` for 200 more.
+fn with_fault(faults: FaultConfig) -> Faulted {
     with_fault_on(Physics::Stub, faults)
 }
 
-fn with_fault_on(physics: Physics, faults: FaultConfig) -> (RobotLink, u32, PlantHandle) {
+fn with_fault_on(physics: Physics, faults: FaultConfig) -> Faulted {
     let (plant, mut link) = setup_with(physics, &PlantConfig::default());
     let frame = hold_pose_frame();
     exchange(&mut link, &frame, 200);
+    settle(&mut link, &plant);
     let good_tick = link.latest().unwrap().tick;
+    let (before, dropped_before) = (plant.status().replies, plant.status().dropped);
     plant.set_faults(faults);
     std::thread::sleep(Duration::from_millis(5));
     exchange(&mut link, &frame, 200);
-    (link, good_tick, plant)
+    settle(&mut link, &plant);
+    let p = plant.status();
+    Faulted {
+        replies: p.replies - before,
+        dropped: p.dropped - dropped_before,
+        link,
+        good_tick,
+        plant,
+    }
 }
 
 fn every_reply(f: impl FnOnce(&mut FaultConfig)) -> FaultConfig {
@@ -120,8 +184,9 @@ fn every_reply(f: impl FnOnce(&mut FaultConfig)) -> FaultConfig {
 #[test]
 fn corrupted_crc_is_counted_and_the_last_good_state_kept() {
     let _bound = common::bound(PLANT_TEST_BOUND);
-    let (link, good_tick, _p) = with_fault(every_reply(|f| f.corrupt_crc_probability = 1.0));
-    assert!(link.stats().bad_crc >= 150, "{:?}", link.stats());
+    let f = with_fault(every_reply(|f| f.corrupt_crc_probability = 1.0));
+    f.all_counted(f.link.stats().bad_crc, "bad CRC");
+    let (link, good_tick) = (&f.link, f.good_tick);
     let kept = link.latest().unwrap().tick;
     assert!(
         kept >= good_tick && kept < good_tick + 50,
@@ -132,39 +197,44 @@ fn corrupted_crc_is_counted_and_the_last_good_state_kept() {
 #[test]
 fn truncated_frames_are_counted_as_wrong_length() {
     let _bound = common::bound(PLANT_TEST_BOUND);
-    let (link, good_tick, _p) = with_fault(every_reply(|f| f.truncate_probability = 1.0));
-    assert!(link.stats().wrong_length >= 150, "{:?}", link.stats());
-    assert!(link.latest().unwrap().tick < good_tick + 50);
+    let f = with_fault(every_reply(|f| f.truncate_probability = 1.0));
+    f.all_counted(f.link.stats().wrong_length, "wrong length");
+    assert!(f.link.latest().unwrap().tick < f.good_tick + 50);
 }
 
 #[test]
 fn nan_in_a_field_is_counted_and_never_becomes_the_state() {
     let _bound = common::bound(PLANT_TEST_BOUND);
-    let (link, _, _p) = with_fault(every_reply(|f| f.nan_probability = 1.0));
-    assert!(link.stats().non_finite >= 150, "{:?}", link.stats());
-    assert!(link.latest().unwrap().is_finite());
+    let f = with_fault(every_reply(|f| f.nan_probability = 1.0));
+    f.all_counted(f.link.stats().non_finite, "non-finite");
+    assert!(f.link.latest().unwrap().is_finite());
 }
 
 #[test]
 fn old_firmware_frames_are_recognised_by_name() {
     let _bound = common::bound(PLANT_TEST_BOUND);
-    let (link, _, _p) = with_fault(every_reply(|f| f.old_firmware_probability = 1.0));
-    assert!(link.stats().old_firmware >= 150, "{:?}", link.stats());
-    let e = link.last_error().unwrap().to_string();
+    let f = with_fault(every_reply(|f| f.old_firmware_probability = 1.0));
+    f.all_counted(f.link.stats().old_firmware, "old firmware");
+    let e = f.link.last_error().unwrap().to_string();
     assert!(e.contains("3.1") && e.contains("684"), "{e}");
 }
 
 #[test]
 fn random_and_burst_losses_show_as_missing_replies() {
     let _bound = common::bound(PLANT_TEST_BOUND);
-    let (link, _, plant) = with_fault(every_reply(|f| {
+    let f = with_fault(every_reply(|f| {
         f.loss_probability = 0.3;
         f.burst_every = 20;
         f.burst_length = 5;
     }));
-    let s = link.stats();
-    let dropped = plant.status().dropped;
-    assert!(dropped >= 60, "dropped {dropped}");
+    let s = f.link.stats();
+    // 30 % at random plus 5 in every 20: about 44 % of the replies; at least a quarter.
+    let (dropped, answered) = (f.dropped, f.replies);
+    assert!(
+        dropped >= 20 && dropped * 4 >= dropped + answered,
+        "dropped {dropped}, sent {answered}"
+    );
+    let dropped = f.plant.status().dropped;
     assert_eq!(s.rejected(), 0);
     assert!(
         s.accepted <= s.sent - dropped + 5,
@@ -187,8 +257,10 @@ fn a_silent_robot_sends_nothing_for_the_configured_time() {
     let during = link.stats().accepted - before;
     assert!(during < 15, "{during} states arrived while silent");
     exchange(&mut link, &frame, 150); // answering again
-    assert!(link.stats().accepted - before - during > 80);
-    assert!(plant.status().silenced >= 80);
+    settle(&mut link, &plant);
+    // Counts of a loaded machine's plant, whose socket may drop commands: some, not all.
+    assert!(link.stats().accepted - before - during > 20);
+    assert!(plant.status().silenced >= 20);
 }
 
 #[test]
@@ -282,17 +354,17 @@ fn a_quaternion_far_from_unit_length_is_refused_and_counted() {
 fn the_mujoco_plant_goes_through_the_same_fault_injection() {
     let _bound = common::bound(PLANT_TEST_BOUND);
     let p = Physics::Mujoco;
-    let (link, good, _p) = with_fault_on(p, every_reply(|f| f.corrupt_crc_probability = 1.0));
-    assert!(link.stats().bad_crc >= 150, "{:?}", link.stats());
-    assert!(link.latest().unwrap().tick < good + 50);
-    let (link, _, _p) = with_fault_on(p, every_reply(|f| f.truncate_probability = 1.0));
-    assert!(link.stats().wrong_length >= 150, "{:?}", link.stats());
-    let (link, _, _p) = with_fault_on(p, every_reply(|f| f.nan_probability = 1.0));
-    assert!(link.stats().non_finite >= 150, "{:?}", link.stats());
-    assert!(link.latest().unwrap().is_finite());
-    let (link, _, _p) = with_fault_on(p, every_reply(|f| f.old_firmware_probability = 1.0));
-    assert!(link.stats().old_firmware >= 150, "{:?}", link.stats());
-    let (link, _, plant) = with_fault_on(
+    let f = with_fault_on(p, every_reply(|f| f.corrupt_crc_probability = 1.0));
+    f.all_counted(f.link.stats().bad_crc, "bad CRC");
+    assert!(f.link.latest().unwrap().tick < f.good_tick + 50);
+    let f = with_fault_on(p, every_reply(|f| f.truncate_probability = 1.0));
+    f.all_counted(f.link.stats().wrong_length, "wrong length");
+    let f = with_fault_on(p, every_reply(|f| f.nan_probability = 1.0));
+    f.all_counted(f.link.stats().non_finite, "non-finite");
+    assert!(f.link.latest().unwrap().is_finite());
+    let f = with_fault_on(p, every_reply(|f| f.old_firmware_probability = 1.0));
+    f.all_counted(f.link.stats().old_firmware, "old firmware");
+    let f = with_fault_on(
         p,
         every_reply(|f| {
             f.loss_probability = 0.3;
@@ -300,17 +372,28 @@ fn the_mujoco_plant_goes_through_the_same_fault_injection() {
             f.burst_length = 5;
         }),
     );
-    assert!(plant.status().dropped >= 60, "{:?}", plant.status().dropped);
-    assert_eq!(link.stats().rejected(), 0);
-    let (link, _, plant) = with_fault_on(
+    assert!(
+        f.dropped >= 20 && f.dropped * 4 >= f.dropped + f.replies,
+        "dropped {}, sent {}",
+        f.dropped,
+        f.replies
+    );
+    assert_eq!(f.link.stats().rejected(), 0);
+    let f = with_fault_on(
         p,
         every_reply(|f| {
             f.silent_after_ms = Some(0.0);
             f.silent_for_ms = 1e9;
         }),
     );
-    assert!(plant.status().silenced >= 150);
-    assert!(link.stats().accepted < 250, "{:?}", link.stats());
+    // Silent from the fault on: the plant sends nothing more (but a reply already on its way).
+    assert!(
+        f.replies <= 2,
+        "{} replies: {:?}",
+        f.replies,
+        f.plant.status()
+    );
+    assert!(f.plant.status().silenced >= 20);
     let (plant, mut link) = setup_with(p, &PlantConfig::default());
     plant.set_faults(every_reply(|f| f.extra_delay_ms = 30.0));
     link.send(&hold_pose_frame()).unwrap();
@@ -343,8 +426,13 @@ fn torque_frame(tau_nm: f32) -> [u8; LOWCMD_LEN] {
     frame
 }
 
-/// Time from sending a torque command until a state frame reports it as applied.
+/// Time from sending a torque command until a state frame reports it as applied: the least
+/// of three tries, so that a stall of the machine in one of them does not count.
 fn time_to_torque(link: &mut RobotLink) -> Duration {
+    (0..3).map(|_| one_time_to_torque(link)).min().unwrap()
+}
+
+fn one_time_to_torque(link: &mut RobotLink) -> Duration {
     exchange(link, &torque_frame(0.0), 50);
     let frame = torque_frame(4.0);
     let start = Instant::now();
@@ -380,11 +468,16 @@ fn a_command_latency_holds_commands_back_on_both_plants() {
         println!(
             "{physics:?}: torque applied after {prompt:?} without latency, {late:?} with 40 ms"
         );
+        // Each figure is the best of three tries (a stall inflates one try, not all three),
+        // and the latency is read against this run's own prompt figure, not an absolute.
         assert!(
             prompt < Duration::from_millis(30),
             "{physics:?}: {prompt:?}"
         );
         assert!(late >= Duration::from_millis(39), "{physics:?}: {late:?}");
-        assert!(late < Duration::from_millis(400), "{physics:?}: {late:?}");
+        assert!(
+            late - prompt < Duration::from_millis(100),
+            "{physics:?}: {late:?} against {prompt:?} without latency"
+        );
     }
 }
