@@ -254,6 +254,15 @@ pub struct LinkConfig {
     /// Status encoding: "json" (plain JSON text) or "ros_string" (the same JSON inside a
     /// CDR `std_msgs/msg/String`, for ROS 2 UAVs behind zenoh-bridge-ros2dds).
     pub status_format: String,
+    /// "plain" (the keys above as zenoh keys) or "rmw_zenoh" (ROS 2's Zenoh middleware: the
+    /// keys are ROS topic names, with rmw_zenoh's data keys, attachment and liveliness tokens;
+    /// the status is a `std_msgs/msg/String`).
+    pub key_style: String,
+    /// ROS_DOMAIN_ID of the ROS 2 graph (rmw_zenoh style).
+    pub ros_domain_id: u32,
+    /// The node the link appears as, and its namespace (the topics' too).
+    pub ros_node_name: String,
+    pub ros_namespace: String,
 }
 
 /// Which physics runs behind the plant's UDP server.
@@ -575,6 +584,71 @@ impl Default for IpcConfig {
     }
 }
 
+/// A valid ROS name token: letters, digits and `_`, not starting with a digit (rcl's rule).
+pub fn is_ros_name_token(s: &str) -> bool {
+    !s.is_empty()
+        && !s.starts_with(|c: char| c.is_ascii_digit())
+        && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+}
+
+impl LinkConfig {
+    /// rmw_zenoh's session defaults where the file sets no endpoints: like every ROS 2 node,
+    /// join the router on this machine (`rmw_zenohd`, tcp/localhost:7447) and listen on a free
+    /// local port for the peers the router tells of.
+    fn apply_style_defaults(&mut self, text: &str) {
+        if self.key_style != "rmw_zenoh" {
+            return;
+        }
+        let table: Option<toml::Table> = toml::from_str(text).ok();
+        let link = table.as_ref().and_then(|t| t.get("link"));
+        let has = |key: &str| link.is_some_and(|l| l.get(key).is_some());
+        if !has("listen") {
+            self.listen = vec!["tcp/localhost:0".into()];
+        }
+        if !has("connect") {
+            self.connect = vec!["tcp/localhost:7447".into()];
+        }
+    }
+
+    /// What rcl would refuse in the node name, the namespace and the keys as topic names.
+    fn ros_name_problems(&self) -> Vec<String> {
+        let is_name_token = is_ros_name_token;
+        let mut p = Vec::new();
+        if !is_name_token(&self.ros_node_name) {
+            p.push(format!(
+                "link.ros_node_name = {:?} must be letters, digits and '_', not starting with a digit",
+                self.ros_node_name
+            ));
+        }
+        let ns = &self.ros_namespace;
+        let ns_ok = ns == "/" || (ns.starts_with('/') && ns[1..].split('/').all(is_name_token));
+        if !ns_ok {
+            p.push(format!(
+                "link.ros_namespace = {ns:?} must be \"/\" or \"/a/b\" (ROS name tokens, no trailing '/')"
+            ));
+        }
+        if self.ros_domain_id > 232 {
+            p.push(format!(
+                "link.ros_domain_id = {} is beyond ROS 2's 0..=232",
+                self.ros_domain_id
+            ));
+        }
+        for (key, v) in [
+            ("link.request_key", &self.request_key),
+            ("link.imu_key", &self.imu_key),
+            ("link.velocity_key", &self.velocity_key),
+            ("link.status_key", &self.status_key),
+        ] {
+            if !v.split('/').all(is_name_token) {
+                p.push(format!(
+                    "{key} = {v:?} is not a relative ROS topic name (name tokens separated by '/') as key_style = \"rmw_zenoh\" needs"
+                ));
+            }
+        }
+        p
+    }
+}
+
 impl Default for LinkConfig {
     fn default() -> Self {
         LinkConfig {
@@ -599,6 +673,10 @@ impl Default for LinkConfig {
             frame_id: "quadruped_imu".into(),
             status_idle_rate_hz: 2.0,
             status_format: "json".into(),
+            key_style: "plain".into(),
+            ros_domain_id: 0,
+            ros_node_name: "himha".into(),
+            ros_namespace: "/".into(),
         }
     }
 }
@@ -688,10 +766,11 @@ impl Config {
 
     /// Parses and validates TOML text; `path` only names the source in messages.
     pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let mut cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: path.to_owned(),
             message: e.to_string(),
         })?;
+        cfg.link.apply_style_defaults(text);
         cfg.validate().map_err(|problems| ConfigError::Invalid {
             path: path.to_owned(),
             problems,
@@ -967,6 +1046,17 @@ impl Config {
                 k.status_format
             ));
         }
+        if k.key_style != "plain" && k.key_style != "rmw_zenoh" {
+            p.push(format!(
+                "link.key_style = {:?} must be \"plain\" or \"rmw_zenoh\"",
+                k.key_style
+            ));
+        }
+        if k.key_style == "rmw_zenoh" {
+            for problem in k.ros_name_problems() {
+                p.push(problem);
+            }
+        }
         if k.mode == "client" && k.connect.is_empty() {
             p.push("link.mode = \"client\" needs link.connect (the router's endpoint)".into());
         }
@@ -1222,6 +1312,37 @@ mod tests {
         assert!(e.contains("joints.default_pose_rad.calf = -0.7"), "{e}");
         let e = parse("[command]\ntimeout_s = 0.1\n").unwrap_err();
         assert!(e.contains("command.timeout_s"), "{e}");
+    }
+
+    #[test]
+    fn rmw_zenoh_style_joins_the_local_router_unless_told_otherwise() {
+        let c = Config::parse("[link]\nkey_style = \"rmw_zenoh\"\n", Path::new("t.toml")).unwrap();
+        assert_eq!(c.link.connect, ["tcp/localhost:7447"]);
+        assert_eq!(c.link.listen, ["tcp/localhost:0"]);
+        let c = Config::parse(
+            "[link]\nkey_style = \"rmw_zenoh\"\nconnect = [\"tcp/10.0.0.2:7447\"]\nlisten = []\n",
+            Path::new("t.toml"),
+        )
+        .unwrap();
+        assert_eq!(c.link.connect, ["tcp/10.0.0.2:7447"]);
+        assert!(c.link.listen.is_empty());
+        // The plain style keeps its own defaults.
+        let c = Config::parse("[link]\n", Path::new("t.toml")).unwrap();
+        assert_eq!(c.link, LinkConfig::default());
+        let e = parse(
+            "[link]\nkey_style = \"rmw_zenoh\"\nros_node_name = \"1x\"\nros_namespace = \"/a/\"\nimu_key = \"imu-raw\"\nros_domain_id = 300\n",
+        )
+        .unwrap_err();
+        for k in ["ros_node_name", "ros_namespace", "imu_key", "ros_domain_id"] {
+            assert!(e.contains(&format!("link.{k}")), "{k}: {e}");
+        }
+        assert!(
+            parse("[link]\nkey_style = \"ros\"\n")
+                .unwrap_err()
+                .contains("key_style")
+        );
+        // Plain keys need not be ROS names.
+        parse("[link]\nimu_key = \"imu-raw\"\n").unwrap();
     }
 
     #[test]

@@ -175,6 +175,11 @@ pub fn uav(args: UavArgs) -> Result<i32> {
         Some(p) => load(p)?.link,
         None => LinkConfig::default(),
     };
+    if link.key_style == "rmw_zenoh" {
+        anyhow::bail!(
+            "himha uav speaks the plain key style only; a ROS 2 UAV with rmw_zenoh uses ros2 topic echo / pub (docs/uav-link.md)"
+        );
+    }
     if !(args.refresh_hz > 0.0 && args.refresh_hz.is_finite()) {
         anyhow::bail!("--refresh-hz must be positive");
     }

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
+use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::{Sample, SampleKind};
@@ -21,6 +22,7 @@ use crate::ipc::wake::Wake;
 pub mod calm;
 pub mod cdr;
 pub mod cli;
+pub mod rmw;
 pub mod status;
 pub mod uav;
 mod worker;
@@ -51,6 +53,10 @@ pub struct LinkReport {
     pub rejected_oversized: u64,
     /// Dropped because the link's request queue was full (a flood).
     pub rejected_queue_full: u64,
+    /// rmw_zenoh style: dropped for a missing or malformed attachment, and for the labelled
+    /// attachment of rmw_zenoh before Jazzy 0.2.4 / Humble 0.1.2.
+    pub rejected_attachment: u64,
+    pub rejected_old_attachment: u64,
     /// Requests sent to the service over the IPC, repeats included.
     pub forwarded: u64,
     /// DOCK_OFF sent again because the state still showed docking.
@@ -87,7 +93,12 @@ impl LinkReport {
 
     /// Requests dropped by the link or refused by the service.
     pub fn rejected(&self) -> u64 {
-        self.rejected_malformed + self.rejected_oversized + self.rejected_queue_full + self.refused
+        self.rejected_malformed
+            + self.rejected_oversized
+            + self.rejected_queue_full
+            + self.rejected_attachment
+            + self.rejected_old_attachment
+            + self.refused
     }
 }
 
@@ -113,6 +124,13 @@ impl std::fmt::Display for LinkReport {
             self.refused,
             self.undelivered
         )?;
+        if self.rejected_attachment + self.rejected_old_attachment > 0 {
+            writeln!(
+                f,
+                "  rejected for the rmw_zenoh attachment: {} missing or malformed, {} in the old labelled format",
+                self.rejected_attachment, self.rejected_old_attachment
+            )?;
+        }
         let published: Vec<String> = self
             .published
             .iter()
@@ -151,6 +169,8 @@ struct Counters {
     malformed: AtomicU64,
     oversized: AtomicU64,
     queue_full: AtomicU64,
+    attachment: AtomicU64,
+    old_attachment: AtomicU64,
 }
 
 impl Counters {
@@ -201,6 +221,23 @@ struct Outputs {
     velocity: Publisher<'static>,
     status: Publisher<'static>,
     _requests: Subscriber<()>,
+    /// rmw_zenoh style only.
+    rmw: Option<RmwOutputs>,
+}
+
+/// What the rmw_zenoh style adds: the publishers' GIDs (imu, velocity, status) for their
+/// attachments, and the liveliness tokens that make the node and its topics visible.
+struct RmwOutputs {
+    gids: [[u8; 16]; 3],
+    tokens: Vec<LivelinessToken>,
+}
+
+/// How the status travels: rmw_zenoh style always as `std_msgs/msg/String`.
+fn status_format(cfg: &LinkConfig) -> status::StatusFormat {
+    match rmw::KeyStyle::from_config(&cfg.key_style) {
+        rmw::KeyStyle::RmwZenoh => status::StatusFormat::RosString,
+        rmw::KeyStyle::Plain => status::StatusFormat::from_config(&cfg.status_format),
+    }
 }
 
 fn declare_err(key: &str) -> impl FnOnce(zenoh::Error) -> LinkError + '_ {
@@ -218,6 +255,18 @@ impl Outputs {
         counters: Arc<Counters>,
         wake: Arc<Wake>,
     ) -> Result<Outputs, LinkError> {
+        let style = rmw::KeyStyle::from_config(&cfg.key_style);
+        let graph = (style == rmw::KeyStyle::RmwZenoh)
+            .then(|| rmw::Graph::new(cfg, &session.zid().to_string(), REQUEST_QUEUE as u32));
+        let key_of = |plain: &str, e: fn(&rmw::Graph) -> &rmw::Entity| {
+            graph
+                .as_ref()
+                .map_or(plain.to_owned(), |g| e(g).key.clone())
+        };
+        let imu_key = key_of(&cfg.imu_key, |g| &g.imu);
+        let velocity_key = key_of(&cfg.velocity_key, |g| &g.velocity);
+        let status_key = key_of(&cfg.status_key, |g| &g.status);
+        let request_key = key_of(&cfg.request_key, |g| &g.requests);
         // State: newest wins (Drop), no batching, ahead of bulk traffic.
         let state = |key: &str, schema: &str| {
             session
@@ -229,34 +278,66 @@ impl Outputs {
                 .wait()
                 .map_err(declare_err(key))
         };
-        let imu = state(&cfg.imu_key, "sensor_msgs/msg/Imu")?;
-        let velocity = state(&cfg.velocity_key, "geometry_msgs/msg/TwistStamped")?;
-        let status_encoding = match status::StatusFormat::from_config(&cfg.status_format) {
+        let imu = state(&imu_key, rmw::IMU.name)?;
+        let velocity = state(&velocity_key, rmw::TWIST_STAMPED.name)?;
+        let status_encoding = match status_format(cfg) {
             status::StatusFormat::Json => Encoding::APPLICATION_JSON,
             status::StatusFormat::RosString => {
-                Encoding::APPLICATION_CDR.with_schema("std_msgs/msg/String")
+                Encoding::APPLICATION_CDR.with_schema(rmw::STRING.name)
             }
         };
         let status = session
-            .declare_publisher(cfg.status_key.clone())
+            .declare_publisher(status_key.clone())
             .congestion_control(CongestionControl::Drop)
             .priority(Priority::InteractiveHigh)
             .express(true)
             .encoding(status_encoding)
             .wait()
-            .map_err(declare_err(&cfg.status_key))?;
-        let key = cfg.request_key.clone();
+            .map_err(declare_err(&status_key))?;
+        let key = request_key.clone();
         let requests = session
-            .declare_subscriber(cfg.request_key.clone())
-            .callback(move |s: Sample| on_request(&s, &key, &tx, &counters, &wake))
+            .declare_subscriber(request_key.clone())
+            .callback(move |s: Sample| on_request(&s, &key, style, &tx, &counters, &wake))
             .wait()
-            .map_err(declare_err(&cfg.request_key))?;
+            .map_err(declare_err(&request_key))?;
+        let rmw = match &graph {
+            None => None,
+            Some(g) => {
+                // The node first: a graph that sees an entity looks for its node.
+                let mut tokens = Vec::new();
+                for t in [
+                    g.node.token(),
+                    g.imu.token.clone(),
+                    g.velocity.token.clone(),
+                    g.status.token.clone(),
+                    g.requests.token.clone(),
+                ] {
+                    let token = session
+                        .liveliness()
+                        .declare_token(t.clone())
+                        .wait()
+                        .map_err(declare_err(&t))?;
+                    tokens.push(token);
+                }
+                tracing::info!(
+                    node = %g.node.token(),
+                    imu = %g.imu.key,
+                    requests = %g.requests.key,
+                    "UAV link: rmw_zenoh node declared"
+                );
+                Some(RmwOutputs {
+                    gids: [g.imu.gid, g.velocity.gid, g.status.gid],
+                    tokens,
+                })
+            }
+        };
         Ok(Outputs {
             session,
             imu,
             velocity,
             status,
             _requests: requests,
+            rmw,
         })
     }
 
@@ -272,7 +353,10 @@ impl Outputs {
                     velocity,
                     status,
                     _requests,
+                    rmw,
                 } = self;
+                // Tokens first: the graph forgets the node before its topics go quiet.
+                drop(rmw.map(|r| r.tokens));
                 drop((imu, velocity, status, _requests));
                 if let Err(e) = session.close().wait() {
                     tracing::debug!("zenoh close: {e}");
@@ -289,8 +373,28 @@ impl Outputs {
 }
 
 /// On zenoh's receive thread: check, count, hand over. Never blocks.
-fn on_request(s: &Sample, key: &str, tx: &SyncSender<UavRequest>, c: &Counters, wake: &Wake) {
+fn on_request(
+    s: &Sample,
+    key: &str,
+    style: rmw::KeyStyle,
+    tx: &SyncSender<UavRequest>,
+    c: &Counters,
+    wake: &Wake,
+) {
     Counters::add(&c.received);
+    if style == rmw::KeyStyle::RmwZenoh {
+        let bytes = s.attachment().map(|a| a.to_bytes());
+        if let Err(r) = rmw::Attachment::parse(bytes.as_deref()) {
+            let n = match r {
+                rmw::AttachmentReject::OldFormat => Counters::add(&c.old_attachment),
+                _ => Counters::add(&c.attachment),
+            };
+            if worth_logging(n) {
+                tracing::warn!(key, count = n, "docking request dropped: {r}");
+            }
+            return;
+        }
+    }
     if s.kind() == SampleKind::Delete {
         let n = Counters::add(&c.malformed);
         if worth_logging(n) {
@@ -363,6 +467,9 @@ pub fn spawn(
         listen: &cfg.listen,
         connect: &cfg.connect,
         multicast_scouting: cfg.multicast_scouting,
+        // rmw_zenoh's peers meet through the router's gossip; a router does not relay between
+        // two peers of its own.
+        gossip: rmw::KeyStyle::from_config(&cfg.key_style) == rmw::KeyStyle::RmwZenoh,
         file: cfg.zenoh_config.as_deref(),
     })?;
     let counters = Arc::new(Counters::default());
@@ -398,6 +505,7 @@ pub fn spawn(
             listen = ?cfg.listen,
             connect = ?cfg.connect,
             requests = %cfg.request_key,
+            key_style = %cfg.key_style,
             "UAV link up"
         );
     }

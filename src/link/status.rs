@@ -41,6 +41,12 @@ pub struct DockingStatus {
     /// queue full) or the service refused.
     pub requests_received: u64,
     pub requests_rejected: u64,
+    /// Of those rejected, rmw_zenoh style: requests without a valid attachment, and those with
+    /// the labelled attachment of rmw_zenoh before Jazzy 0.2.4 / Humble 0.1.2.
+    #[serde(default)]
+    pub requests_bad_attachment: u64,
+    #[serde(default)]
+    pub requests_old_attachment: u64,
 }
 
 /// How the status travels.
@@ -109,6 +115,8 @@ mod tests {
             est_vel_mps: [0.1, 0.0, 0.0],
             requests_received: 3,
             requests_rejected: 0,
+            requests_bad_attachment: 0,
+            requests_old_attachment: 0,
         };
         for f in [StatusFormat::Json, StatusFormat::RosString] {
             let b = s.encode(f, Vec::new());

@@ -157,6 +157,7 @@ pub fn run(
         listen: &o.listen,
         connect: &o.connect,
         multicast_scouting: false,
+        gossip: false,
         file: o.zenoh_config.as_deref(),
     })?;
     let session = zenoh::open(zcfg).wait().map_err(zerr)?;

@@ -21,9 +21,11 @@ use crate::ipc::types::{CommandMsg, LocoState, StateArrival, kind};
 use crate::ipc::wake::{self, Wake};
 use crate::link::calm::{CalmParams, CalmWindow, roll_pitch};
 use crate::link::cdr::{Imu, Stamp, TwistStamped};
+use crate::link::rmw;
 use crate::link::status::{DockingStatus, StatusFormat};
 use crate::link::{
-    Counters, LinkError, LinkReport, Outputs, UavRequest, attachment, utc_now_ns, worth_logging,
+    Counters, LinkError, LinkReport, Outputs, UavRequest, attachment, status_format, utc_now_ns,
+    worth_logging,
 };
 
 /// Who asks, in [`CommandMsg::source`].
@@ -146,7 +148,7 @@ impl Worker {
             period: Duration::from_secs_f64(1.0 / cfg.publish_rate_hz as f64),
             idle_status_period: (cfg.status_idle_rate_hz > 0.0)
                 .then(|| Duration::from_secs_f64(1.0 / cfg.status_idle_rate_hz as f64)),
-            format: StatusFormat::from_config(&cfg.status_format),
+            format: status_format(&cfg),
             calm: CalmWindow::new(CalmParams::from_link(&cfg, 0.1)),
             ipc: Ipc::new(&instance),
             fwd: Forwarder::new(cfg.lease_s),
@@ -300,11 +302,25 @@ impl Link {
         };
         let seq = self.seq[which];
         self.seq[which] += 1;
-        match p
-            .put(bytes)
-            .attachment(&attachment(seq, utc_now_ns())[..])
-            .wait()
-        {
+        let now = utc_now_ns();
+        let mut a = [0u8; rmw::ATTACHMENT_BYTES];
+        let n = match &o.rmw {
+            None => {
+                a[..16].copy_from_slice(&attachment(seq, now));
+                16
+            }
+            // rmw_zenoh counts from 1.
+            Some(r) => {
+                a = rmw::Attachment {
+                    sequence_number: seq as i64 + 1,
+                    source_timestamp_ns: now as i64,
+                    gid: r.gids[which],
+                }
+                .encode();
+                rmw::ATTACHMENT_BYTES
+            }
+        };
+        match p.put(bytes).attachment(&a[..n]).wait() {
             Ok(()) => self.published[which] += 1,
             Err(e) => {
                 self.report.publish_errors += 1;
@@ -351,9 +367,13 @@ impl Link {
         let calm = self.calm.calm();
         let c = &self.counters;
         let received = Counters::get(&c.received);
+        let bad_attachment = Counters::get(&c.attachment);
+        let old_attachment = Counters::get(&c.old_attachment);
         let rejected = Counters::get(&c.malformed)
             + Counters::get(&c.oversized)
             + Counters::get(&c.queue_full)
+            + bad_attachment
+            + old_attachment
             + self.report.refused;
         let p = self.calm.params();
         let st = DockingStatus {
@@ -378,6 +398,8 @@ impl Link {
             est_vel_mps: s.map_or([0.0; 3], |s| s.est_vel_mps),
             requests_received: received,
             requests_rejected: rejected,
+            requests_bad_attachment: bad_attachment,
+            requests_old_attachment: old_attachment,
         };
         self.put(2, st.encode(self.format, Vec::with_capacity(STATUS_BYTES)));
     }
@@ -392,6 +414,8 @@ impl Link {
         r.rejected_malformed = Counters::get(&c.malformed);
         r.rejected_oversized = Counters::get(&c.oversized);
         r.rejected_queue_full = Counters::get(&c.queue_full);
+        r.rejected_attachment = Counters::get(&c.attachment);
+        r.rejected_old_attachment = Counters::get(&c.old_attachment);
         r.published = vec![
             (self.cfg.imu_key.clone(), self.published[0]),
             (self.cfg.velocity_key.clone(), self.published[1]),

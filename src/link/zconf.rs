@@ -17,6 +17,9 @@ pub struct ZenohSettings<'a> {
     /// Multicast scouting and gossip (off unless asked for: UDP multicast over WiFi is
     /// unreliable and would connect to anything on the LAN).
     pub multicast_scouting: bool,
+    /// Gossip scouting alone (also on with multicast scouting): how rmw_zenoh's peers find each
+    /// other through their router, over the connections they already have.
+    pub gossip: bool,
     pub file: Option<&'a Path>,
 }
 
@@ -40,7 +43,7 @@ pub fn build(s: &ZenohSettings<'_>) -> Result<zenoh::Config, LinkError> {
     insert(
         &mut c,
         "scouting/gossip/enabled",
-        &json!(s.multicast_scouting),
+        &json!(s.multicast_scouting || s.gossip),
     )?;
     // Reconnect quickly when the other side comes back (the default backs off to 4 s).
     insert(
@@ -62,6 +65,7 @@ pub fn connect_only(connect: &[String]) -> Result<zenoh::Config, LinkError> {
         listen: &[],
         connect,
         multicast_scouting: false,
+        gossip: false,
         file: None,
     })
 }
@@ -113,6 +117,7 @@ mod tests {
             listen,
             connect: &[],
             multicast_scouting: false,
+            gossip: false,
             file,
         }
     }
