@@ -471,9 +471,24 @@ fn status_json(payload: &[u8]) -> serde_json::Value {
 
 #[test]
 fn a_peer_that_knows_only_rmw_zenoh_sees_the_node_and_docks_the_robot() {
+    sees_the_node_and_docks(false);
+}
+
+/// himha as a client of a router elsewhere (the UAV's): the router relays everything, the UAV's
+/// nodes never reach himha directly.
+#[test]
+fn as_a_client_of_the_router_the_same() {
+    sees_the_node_and_docks(true);
+}
+
+fn sees_the_node_and_docks(client: bool) {
     let _bound = bound(SERVICE_TEST_BOUND);
     let (router, router_ep) = router();
-    let cfg = test_config(&router_ep);
+    let mut cfg = test_config(&router_ep);
+    if client {
+        cfg.link.mode = "client".into();
+        cfg.link.listen = Vec::new();
+    }
     let link = start_link(&cfg);
     let service = Service::start(&cfg);
     let mut obs = Observer::connect(&cfg.ipc.instance);
@@ -569,14 +584,19 @@ fn a_peer_that_knows_only_rmw_zenoh_sees_the_node_and_docks_the_robot() {
         ("std_msgs::msg::dds_::Bool_", BOOL_HASH)
     );
     parse_qos(&qos).unwrap();
-    // The link's session is the token's zid, and the UAV reached it directly (gossip).
+    // The link's session is the token's zid; as a peer, the UAV reached it directly (gossip).
     let peers: Vec<String> = uav
         .info()
         .peers_zid()
         .wait()
         .map(|z| z.to_string())
         .collect();
-    assert!(peers.contains(&node.zid), "{peers:?} vs {}", node.zid);
+    assert_eq!(
+        peers.contains(&node.zid),
+        !client,
+        "{peers:?} vs {}",
+        node.zid
+    );
 
     // The UAV's own publisher, announced like a ROS 2 node's, its GID from its token.
     let uav_zid = uav.zid().to_string();
