@@ -437,6 +437,27 @@ fn subscribe(s: &zenoh::Session, key: &str, inbox: &Inbox) -> zenoh::pubsub::Sub
         .unwrap()
 }
 
+/// A peer like a ROS 2 node: it joins the router and listens for the peers it hears of.
+fn ros_peer(router_ep: &str) -> zenoh::Session {
+    let cfg = loopback("peer", &["tcp/127.0.0.1:0".into()], &[router_ep.to_owned()]);
+    within(ZENOH_TIMEOUT, "the UAV's session", move || {
+        zenoh::open(cfg).wait()
+    })
+    .unwrap()
+}
+
+/// The tokens the session sees once the link's five are there (or after 10 s).
+fn graph(s: &zenoh::Session) -> Vec<String> {
+    let t0 = Instant::now();
+    loop {
+        let found = tokens(s);
+        if found.len() >= 5 || t0.elapsed() > Duration::from_secs(10) {
+            return found;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// All `@ros2_lv/<domain>/**` tokens the session can see now.
 fn tokens(s: &zenoh::Session) -> Vec<String> {
     let found = Arc::new(Mutex::new(Vec::new()));
@@ -494,15 +515,7 @@ fn sees_the_node_and_docks(client: bool) {
     let mut obs = Observer::connect(&cfg.ipc.instance);
 
     // The UAV: a peer like a ROS 2 node, on the same router.
-    let ucfg = loopback(
-        "peer",
-        &["tcp/127.0.0.1:0".into()],
-        std::slice::from_ref(&router_ep),
-    );
-    let uav = within(ZENOH_TIMEOUT, "the UAV's session", move || {
-        zenoh::open(ucfg).wait()
-    })
-    .unwrap();
+    let uav = ros_peer(&router_ep);
     let imu_key = data_key("quadruped/imu", "sensor_msgs::msg::dds_::Imu_", IMU_HASH);
     let twist_key = data_key(
         "quadruped/velocity",
@@ -527,17 +540,10 @@ fn sees_the_node_and_docks(client: bool) {
     ];
 
     // The graph: the node and its entities, by their tokens.
-    let t0 = Instant::now();
-    let found = loop {
-        let found: Vec<Token> = tokens(&uav)
-            .iter()
-            .map(|k| parse_token(k).unwrap_or_else(|e| panic!("token grammar: {e}")))
-            .collect();
-        if found.len() >= 5 || t0.elapsed() > Duration::from_secs(10) {
-            break found;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let found: Vec<Token> = graph(&uav)
+        .iter()
+        .map(|k| parse_token(k).unwrap_or_else(|e| panic!("token grammar: {e}")))
+        .collect();
     let node = found
         .iter()
         .find(|t| t.kind == "NN")
@@ -740,4 +746,110 @@ fn crate_plain_attachment() -> Vec<u8> {
     let mut a = 7u64.to_le_bytes().to_vec();
     a.extend_from_slice(&now_ns().to_le_bytes());
     a
+}
+
+/// The access control of docs/uav-link.md for this style (rules on the rmw_zenoh keys and the
+/// `@ros2_lv` tokens), for every peer on loopback; without `request_in`, no request reaches the
+/// link while the graph and the status still do.
+fn acl_file(dir: &std::path::Path, with_requests: bool) -> PathBuf {
+    let requests = if with_requests {
+        r#"{ id: "request_in", permission: "allow", flows: ["ingress"], messages: ["put"],
+             key_exprs: ["*/quadruped/docking/request/**"] },"#
+    } else {
+        ""
+    };
+    let policy_rules = if with_requests {
+        r#"["declare", "state_out", "request_in"]"#
+    } else {
+        r#"["declare", "state_out"]"#
+    };
+    let text = format!(
+        r#"{{ access_control: {{ enabled: true, default_permission: "deny",
+          rules: [
+            {{ id: "declare", permission: "allow", flows: ["ingress", "egress"],
+               messages: ["declare_subscriber", "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+               key_exprs: ["*/quadruped/**", "@ros2_lv/**"] }},
+            {{ id: "state_out", permission: "allow", flows: ["egress"], messages: ["put"],
+               key_exprs: ["*/quadruped/imu/**", "*/quadruped/velocity/**", "*/quadruped/docking/status/**"] }},
+            {requests}
+          ],
+          subjects: [{{ id: "loopback", interfaces: ["lo"] }}],
+          policies: [{{ rules: {policy_rules}, subjects: ["loopback"] }}] }} }}"#
+    );
+    let f = dir.join("acl.json5");
+    std::fs::write(&f, text).unwrap();
+    f
+}
+
+fn acl_lets_requests_in(with_requests: bool) {
+    let _bound = bound(SERVICE_TEST_BOUND);
+    let dir = tempfile::tempdir().unwrap();
+    let (router, router_ep) = router();
+    let mut cfg = test_config(&router_ep);
+    cfg.link.zenoh_config = Some(acl_file(dir.path(), with_requests));
+    // No service: the link and its status alone.
+    let link = start_link(&cfg);
+    let uav = ros_peer(&router_ep);
+    let status = Inbox::default();
+    let status_key = data_key(
+        "quadruped/docking/status",
+        "std_msgs::msg::dds_::String_",
+        STRING_HASH,
+    );
+    let _sub = subscribe(&uav, &status_key, &status);
+    let found = graph(&uav);
+    assert_eq!(
+        found.len(),
+        5,
+        "the node's tokens through the ACL: {found:?}"
+    );
+    let t0 = Instant::now();
+    while status.count() == 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "no status through the ACL"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let request_key = data_key(
+        "quadruped/docking/request",
+        "std_msgs::msg::dds_::Bool_",
+        BOOL_HASH,
+    );
+    let gid = gid_of("a publisher of the test");
+    for seq in 1..=3 {
+        uav.put(request_key.clone(), vec![0u8, 1, 0, 0, 1])
+            .attachment(make_attachment(seq, &gid))
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .unwrap();
+    }
+    let want = if with_requests { 3 } else { 0 };
+    let t0 = Instant::now();
+    let received = loop {
+        let (p, _) = status.all().last().cloned().unwrap();
+        let n = status_json(&p)["requests_received"].as_u64().unwrap();
+        if (with_requests && n == want) || t0.elapsed() > Duration::from_secs(2) {
+            break n;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(received, want, "requests through the ACL");
+    doing(&test_name(), "the link to stop");
+    let r = link.stop(STOP_TIMEOUT);
+    assert_eq!(r.requests_received, want, "{r}");
+    assert_eq!(r.rejected_attachment + r.rejected_old_attachment, 0, "{r}");
+    drop(_sub);
+    close(uav, "the UAV's session to close");
+    close(router, "the router to close");
+}
+
+#[test]
+fn access_control_on_the_rmw_zenoh_keys_lets_the_graph_status_and_requests_through() {
+    acl_lets_requests_in(true);
+}
+
+#[test]
+fn access_control_without_the_request_rule_keeps_requests_out() {
+    acl_lets_requests_in(false);
 }
