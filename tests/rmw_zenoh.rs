@@ -853,3 +853,23 @@ fn access_control_on_the_rmw_zenoh_keys_lets_the_graph_status_and_requests_throu
 fn access_control_without_the_request_rule_keeps_requests_out() {
     acl_lets_requests_in(false);
 }
+
+#[test]
+fn himha_uav_refuses_the_rmw_zenoh_style_with_a_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("rmw.toml");
+    let stub = std::fs::read_to_string(repo().join("config/stub.toml")).unwrap();
+    // stub.toml has a [link] table: the key goes into it.
+    let text = stub.replacen("[link]\n", "[link]\nkey_style = \"rmw_zenoh\"\n", 1);
+    assert_ne!(text, stub, "config/stub.toml has a [link] table");
+    std::fs::write(&f, text).unwrap();
+    let out = common::output_within(
+        std::process::Command::new(common::BIN)
+            .args(["uav", "--duration", "0.1", "--config"])
+            .arg(&f),
+        common::CLI_TIMEOUT,
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("plain key style only"), "{err}");
+}
