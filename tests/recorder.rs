@@ -47,13 +47,8 @@ fn config(instance: &str, plant: &PlantHandle) -> Config {
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();
     cfg.ipc.instance = instance.to_owned();
     cfg.link.enabled = false;
-    // A shared VM can stall a thread for tens of ms: a generous timeout keeps the run out of Damping.
-    cfg.safety.silence_timeout_ms = 400.0;
-    cfg.modes.stand_duration_s = 0.5;
-    // The motors close the loop on the targets: a loop held back by a loaded machine (stalls of
-    // 100-200 ms seen with two suites at once) leaves no stale torque on the stub's legs to
-    // drive them into a joint limit. These tests are about the recording, not the host PD.
-    cfg.policy.pd = himha::config::PdMode::Motor;
+    // These tests are about the recording, not the loop's timing.
+    common::tolerant_of_load(&mut cfg);
     cfg.record.chunk_interval_s = 0.2;
     cfg.validate().unwrap();
     cfg
@@ -147,6 +142,9 @@ fn recorded_run_with(
     let dir = tempfile::tempdir().unwrap();
     let mut settings = RecorderSettings::from_config(&cfg);
     settings.dir = dir.path().to_owned();
+    // At the loop's own priority (a recorder runs niced by default): the checks below ask for
+    // every tick, and two suites at once starved a niced recorder of its queue's second.
+    settings.nice = 0;
     tweak(&mut settings);
     let stop = Arc::new(AtomicBool::new(false));
     let rec = {
@@ -409,10 +407,10 @@ fn a_recorder_killed_with_sigkill_leaves_a_file_that_reads() {
         assert_eq!(r.by_topic[t].len(), n, "chunks hold whole ticks: {t}");
     }
     let seqs: Vec<u32> = r.by_topic[TOPIC_IMU].iter().map(|m| m.0).collect();
-    assert!(
-        seqs.windows(2).all(|w| w[1] == w[0] + 1),
-        "consecutive ticks"
-    );
+    // In order, none twice. (Consecutive too on a quiet machine; `himha record` runs niced, so
+    // a loaded one may drop ticks from its queue, which it counts, but a killed recorder cannot
+    // report.)
+    assert!(seqs.windows(2).all(|w| w[1] > w[0]), "ticks in order");
     assert!(frames_from_mcap(&files[0]).unwrap().len() == n);
 }
 

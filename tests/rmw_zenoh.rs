@@ -108,8 +108,7 @@ fn test_config(router: &str) -> Config {
         N.fetch_add(1, Ordering::SeqCst)
     );
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();
-    cfg.modes.stand_duration_s = 0.5;
-    cfg.safety.silence_timeout_ms = 400.0;
+    common::tolerant_of_load(&mut cfg);
     cfg.link.enabled = true;
     cfg.link.key_style = "rmw_zenoh".into();
     cfg.link.ros_domain_id = DOMAIN;

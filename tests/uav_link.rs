@@ -86,16 +86,7 @@ fn test_config(listen: &str) -> Config {
     let mut cfg = Config::load(&repo().join("config/stub.toml")).unwrap();
     cfg.ipc.instance = unique_instance();
     cfg.robot.bind = "127.0.0.1:0".parse().unwrap();
-    // The stand's full two seconds: the ramp counts loop ticks, while a starved plant drops the
-    // physics time it is behind (past 50 ms); with two suites at once a 0.5 s ramp ended with a
-    // calf still at its hanging pose near the stop, and the first check after it tripped
-    // (Damping, trip 3, joint 2 at -0.687 rad, the target at -1.24).
-    cfg.modes.stand_duration_s = 2.0;
-    // Two suites at once on two cores held the plant back 401 ms (a silence trip at 400).
-    cfg.safety.silence_timeout_ms = 1000.0;
-    // The motors close the loop on the targets: a loop held back by a loaded machine leaves no
-    // stale host-PD torque on the stub's legs.
-    cfg.policy.pd = himha::config::PdMode::Motor;
+    common::tolerant_of_load(&mut cfg);
     cfg.link.enabled = true;
     cfg.link.mode = "peer".into();
     cfg.link.listen = vec![listen.to_owned()];

@@ -630,6 +630,19 @@ impl Drop for Running {
     }
 }
 
+/// Settings for a service whose test is about something other than the loop's timing (the
+/// link, the recorder), so that it holds on a machine two suites share:
+/// - the stand's full two seconds: the ramp counts loop ticks, while a starved plant drops the
+///   physics time it is behind (past 50 ms); with two suites at once a 0.5 s ramp ended with a
+///   calf still near its hanging pose and the stop, and the first check after it tripped;
+/// - a silence timeout of 1 s: two suites at once held the plant back 401 ms;
+/// - the motor-side PD: a loop held back leaves no stale host-PD torque on the stub's legs.
+pub fn tolerant_of_load(cfg: &mut himha::config::Config) {
+    cfg.modes.stand_duration_s = 2.0;
+    cfg.safety.silence_timeout_ms = 1000.0;
+    cfg.policy.pd = himha::config::PdMode::Motor;
+}
+
 /// A damping frame: no stiffness, no torque, no velocity target, some damping on every motor.
 pub fn is_damping(c: &himha::robot::wire::LowCmd) -> bool {
     c.motors[..12]
