@@ -79,10 +79,11 @@ address = "127.0.0.1:0"
 bind = "127.0.0.1:0"
 [policy]
 model = "{model}"
+pd = "motor"
 [modes]
-stand_duration_s = 0.5
+stand_duration_s = 2.0
 [safety]
-silence_timeout_ms = 400.0
+silence_timeout_ms = 1000.0
 [ipc]
 instance = "{self.instance}"
 [link]
