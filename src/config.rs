@@ -194,6 +194,16 @@ pub struct SafetyConfig {
     /// On shutdown, damping frames go out this long (so the legs come to rest), then the
     /// process exits.
     pub shutdown_damping_s: f32,
+    /// A gap between two ticks of the loop longer than this trips `stall` in the moving modes
+    /// (unset: the silence timeout).
+    pub stall_timeout_ms: Option<f32>,
+}
+
+impl SafetyConfig {
+    /// The loop's own stall limit: `stall_timeout_ms`, or the silence timeout when unset.
+    pub fn stall_timeout_ms(&self) -> f32 {
+        self.stall_timeout_ms.unwrap_or(self.silence_timeout_ms)
+    }
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -547,6 +557,7 @@ impl Default for SafetyConfig {
             estop_buttons: vec!["L2".into(), "B".into()],
             dry_run: false,
             shutdown_damping_s: 1.0,
+            stall_timeout_ms: None,
         }
     }
 }
@@ -894,6 +905,16 @@ impl Config {
             0.2,
             10.0,
         );
+        if let Some(ms) = s.stall_timeout_ms {
+            // Below two periods every tick's jitter would trip it.
+            let period_ms = 1000.0 / self.control_loop.rate_hz;
+            p.range(
+                "safety.stall_timeout_ms",
+                ms as f64,
+                2.0 * period_ms,
+                1000.0,
+            );
+        }
         match button_mask(&s.estop_buttons) {
             Ok(0) => p.push("safety.estop_buttons is empty: the remote e-stop must exist".into()),
             Ok(_) => {}

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use himha::config::Config;
 use himha::control::rt::{LoopState, RtLoop, monotonic_ns};
-use himha::control::{Controller, Mode, Request};
+use himha::control::{Controller, Envelope, Mode, Request};
 use himha::ipc::ring;
 use himha::ipc::wake::Wake;
 use himha::plant::PlantHandle;
@@ -75,11 +75,12 @@ fn steady_state_ticks_allocate_nothing() {
         arrivals: arr_tx,
         wake: Arc::clone(&wake),
         requests: req_rx,
+        urgent: ring::channel(1).1,
         replies: rep_tx,
         timings: timing_tx,
         stop: Arc::new(AtomicBool::new(false)),
         max_ticks: None,
-        shutdown_damping_ticks: 500,
+        shutdown_damping_ns: 1_000_000_000,
     };
     let mut st = LoopState::new(monotonic_ns());
     let timed_policy_steps = Cell::new(0u64);
@@ -111,17 +112,22 @@ fn steady_state_ticks_allocate_nothing() {
     };
 
     run(&mut rt, 50, false);
-    req_tx.push((1, Request::Stand)).unwrap();
+    req_tx
+        .push((1, Envelope::operator(Request::Stand, monotonic_ns())))
+        .unwrap();
     run(&mut rt, 300, false);
     req_tx
         .push((
             2,
-            Request::Walk {
-                vx_mps: 0.3,
-                vy_mps: 0.0,
-                wz_radps: 0.1,
-                hold_s: 30.0,
-            },
+            Envelope::operator(
+                Request::Walk {
+                    vx_mps: 0.3,
+                    vy_mps: 0.0,
+                    wz_radps: 0.1,
+                    hold_s: 30.0,
+                },
+                monotonic_ns(),
+            ),
         ))
         .unwrap();
     // Warm-up: the first policy steps touch ONNX Runtime's lazily built state.
@@ -141,7 +147,12 @@ fn steady_state_ticks_allocate_nothing() {
         timed_policy_steps.get()
     );
 
-    req_tx.push((3, Request::DockOn { lease_s: 10.0 })).unwrap();
+    req_tx
+        .push((
+            3,
+            Envelope::operator(Request::DockOn { lease_s: 10.0 }, monotonic_ns()),
+        ))
+        .unwrap();
     let docking = run(&mut rt, 300, true);
     assert_eq!(rt.controller.mode(), Mode::Docking);
     assert_eq!(

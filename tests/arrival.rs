@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use himha::config::Config;
 use himha::control::rt::{LoopState, RtLoop, monotonic_ns};
 use himha::control::service::{ServiceOptions, run_service};
-use himha::control::{Controller, Mode, Request};
+use himha::control::{Controller, Envelope, Mode, Request};
 use himha::ipc::ring;
 use himha::ipc::service as ipcsvc;
 use himha::ipc::types::{LocoState, StateArrival};
@@ -68,7 +68,7 @@ struct Side {
     rt: RtLoop<OnnxPolicy>,
     st: LoopState,
     robot: UdpSocket,
-    requests: ring::Producer<(u64, Request)>,
+    requests: ring::Producer<(u64, Envelope)>,
     arrivals: ring::Consumer<StateArrival>,
     snapshots: ring::Consumer<LocoState>,
     commands: Vec<[u8; LOWCMD_LEN]>,
@@ -97,11 +97,12 @@ impl Side {
             arrivals: arr_tx,
             wake: Arc::new(Wake::new().unwrap()),
             requests: req_rx,
+            urgent: ring::channel(1).1,
             replies: rep_tx,
             timings: timing_tx,
             stop: Arc::new(AtomicBool::new(false)),
             max_ticks: None,
-            shutdown_damping_ticks: 0,
+            shutdown_damping_ns: 0,
         };
         Side {
             rt,
@@ -145,7 +146,9 @@ fn reading_the_answer_between_ticks_changes_no_command() {
     for k in 0..600u64 {
         if k == 20 {
             for s in [&mut early, &mut at_tick] {
-                s.requests.push((1, Request::Stand)).unwrap();
+                s.requests
+                    .push((1, Envelope::operator(Request::Stand, monotonic_ns())))
+                    .unwrap();
             }
         }
         if k == 200 {
@@ -156,7 +159,9 @@ fn reading_the_answer_between_ticks_changes_no_command() {
                 hold_s: 30.0,
             };
             for s in [&mut early, &mut at_tick] {
-                s.requests.push((2, walk)).unwrap();
+                s.requests
+                    .push((2, Envelope::operator(walk, monotonic_ns())))
+                    .unwrap();
             }
         }
         // A tick hands over a state it read itself; none is left at this point.

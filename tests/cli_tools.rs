@@ -366,7 +366,7 @@ fn himha_plant_answers_commands_as_the_robot_would() {
     LowCmd::default().encode(&mut frame).unwrap();
     let start = std::time::Instant::now();
     while link.stats().accepted < 20 && start.elapsed() < std::time::Duration::from_secs(10) {
-        let _ = link.send(&frame);
+        let _ = link.send_unsupervised(&frame);
         std::thread::sleep(std::time::Duration::from_millis(2));
         link.poll();
     }

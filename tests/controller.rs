@@ -5,7 +5,9 @@
 use std::path::PathBuf;
 
 use himha::config::{Config, PdMode};
-use himha::control::controller::{BadFrame, ClearRefusal, Refusal, TickInput};
+use std::cell::Cell;
+
+use himha::control::controller::{BadFrame, ClearRefusal, Refusal, TickInput, Watch};
 use himha::control::{Controller, Mode, Request, TripCause};
 use himha::ipc::types::LocoState;
 use himha::policy::OnnxPolicy;
@@ -37,13 +39,38 @@ fn standing() -> LowState {
     st
 }
 
-fn input(st: &LowState) -> TickInput<'_> {
+/// The tick period of the tests' clock, ns (500 Hz).
+const PERIOD_NS: u64 = 2_000_000;
+
+thread_local! {
+    /// The tests' monotonic clock: [`ticks`] advances it a period per tick.
+    static NOW_NS: Cell<u64> = const { Cell::new(1_000_000_000) };
+}
+
+fn now_ns() -> u64 {
+    NOW_NS.with(|n| n.get())
+}
+
+fn advance(ns: u64) {
+    NOW_NS.with(|n| n.set(n.get() + ns));
+}
+
+fn input_of(st: Option<&LowState>) -> TickInput<'_> {
     TickInput {
-        state: Some(st),
+        state: st,
         state_age_s: 0.0,
-        silence_s: 0.0,
+        now_ns: now_ns(),
+        watch: Watch {
+            tick_gap_s: PERIOD_NS as f32 * 1e-9,
+            fresh: true,
+            ..Watch::default()
+        },
         bad_frame: None,
     }
+}
+
+fn input(st: &LowState) -> TickInput<'_> {
+    input_of(Some(st))
 }
 
 fn ticks(c: &mut Controller<OnnxPolicy>, st: &LowState, n: usize) -> Vec<bool> {
@@ -51,21 +78,14 @@ fn ticks(c: &mut Controller<OnnxPolicy>, st: &LowState, n: usize) -> Vec<bool> {
         .map(|_| {
             let before = c.policy().last().steps;
             c.tick(&input(st));
+            advance(PERIOD_NS);
             c.policy().last().steps > before
         })
         .collect()
 }
 
 fn refused(c: &mut Controller<OnnxPolicy>, st: Option<&LowState>, r: Request) -> Refusal {
-    let reply = c.request(
-        r,
-        &TickInput {
-            state: st,
-            state_age_s: 0.0,
-            silence_s: 0.0,
-            bad_frame: None,
-        },
-    );
+    let reply = c.request(r, &input_of(st));
     reply
         .refused
         .unwrap_or_else(|| panic!("{r:?} accepted in {}", reply.mode))

@@ -61,7 +61,7 @@ fn exchange(link: &mut RobotLink, frame: &[u8; LOWCMD_LEN], ticks: u32) {
     let start = Instant::now();
     for k in 0..ticks {
         link.poll();
-        link.send(frame).unwrap();
+        link.send_unsupervised(frame).unwrap();
         let next = start + Duration::from_micros(2000 * (k as u64 + 1));
         if let Some(d) = next.checked_duration_since(Instant::now()) {
             std::thread::sleep(d);
@@ -183,7 +183,7 @@ fn extra_delay_holds_each_reply_back() {
     let (plant, mut link) = setup();
     plant.set_faults(every_reply(|f| f.extra_delay_ms = 30.0));
     let frame = hold_pose_frame();
-    link.send(&frame).unwrap();
+    link.send_unsupervised(&frame).unwrap();
     let sent = Instant::now();
     while !link.poll() {
         assert!(sent.elapsed() < Duration::from_secs(2), "no reply at all");
@@ -296,7 +296,7 @@ fn the_mujoco_plant_goes_through_the_same_fault_injection() {
     assert!(link.stats().accepted < 250, "{:?}", link.stats());
     let (plant, mut link) = setup_with(p, &PlantConfig::default());
     plant.set_faults(every_reply(|f| f.extra_delay_ms = 30.0));
-    link.send(&hold_pose_frame()).unwrap();
+    link.send_unsupervised(&hold_pose_frame()).unwrap();
     let sent = Instant::now();
     while !link.poll() {
         assert!(sent.elapsed() < Duration::from_secs(2), "no reply at all");
@@ -332,7 +332,7 @@ fn time_to_torque(link: &mut RobotLink) -> Duration {
     let frame = torque_frame(4.0);
     let start = Instant::now();
     loop {
-        link.send(&frame).unwrap();
+        link.send_unsupervised(&frame).unwrap();
         std::thread::sleep(Duration::from_millis(1));
         link.poll();
         if link

@@ -17,7 +17,7 @@ pub fn mode_name(m: u8) -> &'static str {
 
 pub fn state_json(s: &LocoState) -> serde_json::Value {
     let trip = TripCause::from_u8(s.trip_cause).map(|c| c.name());
-    json!({
+    let mut v = json!({
         "tick": s.tick,
         "time_s": s.time_ns as f64 * 1e-9,
         "mode": mode_name(s.mode),
@@ -50,7 +50,20 @@ pub fn state_json(s: &LocoState) -> serde_json::Value {
         "link": {"datagrams": s.datagrams, "accepted": s.accepted, "wrong_length": s.wrong_length,
                  "wrong_level": s.wrong_level, "bad_crc": s.bad_crc, "old_firmware": s.old_firmware,
                  "non_finite": s.non_finite, "bad_quaternion": s.bad_quaternion, "sent": s.sent, "send_errors": s.send_errors},
-    })
+    });
+    // A second object: one `json!` of everything exceeds the macro's recursion limit.
+    let authority = json!({
+        "uav_held": s.uav_held != 0,
+        "requests": {"uav_refused_held": s.uav_refused, "stale": s.requests_stale, "delayed": s.requests_delayed},
+        "stale_obs": s.stale_obs,
+    });
+    if let (Some(v), serde_json::Value::Object(more)) = (v.as_object_mut(), authority) {
+        v.extend(more);
+    }
+    v["link"]["bad_velocity"] = json!(s.bad_velocity);
+    v["link"]["bad_frame_run"] = json!(s.bad_frame_run);
+    v["link"]["floods"] = json!(s.floods);
+    v
 }
 
 pub fn status_line(s: &LocoState) -> String {

@@ -18,6 +18,7 @@ use crate::control::rt::monotonic_ns;
 use crate::control::stance::Stance;
 pub use crate::control::supervisor::BadFrame;
 pub use crate::control::supervisor::ClearRefusal;
+pub use crate::control::supervisor::Watch;
 use crate::control::supervisor::{SafeCmd, Scope, Supervisor, Trip, TripCause};
 use crate::ipc::types::{LocoState, MAX_OBS};
 use crate::policy::contract::PolicyContract;
@@ -135,6 +136,43 @@ impl Request {
     }
 }
 
+/// Who sent a request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    /// The operator: the CLI (or any local program speaking for a person).
+    Operator,
+    /// The UAV, through the link.
+    Uav,
+}
+
+/// A request as the loop receives it: what, from whom, and when.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Envelope {
+    pub request: Request,
+    pub source: Source,
+    /// Monotonic time the client sent it, ns.
+    pub sent_ns: u64,
+    /// Monotonic time it first reached himha, ns: for the UAV link, when the UAV's request
+    /// reached the link; else the time it was sent.
+    pub origin_ns: u64,
+}
+
+impl Envelope {
+    /// The operator's request, sent at monotonic `now_ns`.
+    pub fn operator(request: Request, now_ns: u64) -> Envelope {
+        Envelope {
+            request,
+            source: Source::Operator,
+            sent_ns: now_ns,
+            origin_ns: now_ns,
+        }
+    }
+}
+
+/// A request older than this when the loop takes it is dropped (`damp` excepted): the CLI
+/// gives up after 1 s, and what it gave up on must not happen later.
+pub const REQUEST_MAX_AGE_NS: u64 = 500_000_000;
+
 /// Why a request was refused.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Refusal {
@@ -152,6 +190,13 @@ pub enum Refusal {
     ShuttingDown,
     /// A renewal of a velocity command that is no longer in force.
     NoCommand,
+    /// A UAV's docking request while the operator holds the robot (after `stand`, `sit`,
+    /// `damp`, a trip or `clear`), or one the link received before the operator's last command.
+    HeldByOperator,
+    /// Only the operator asks for this.
+    OperatorOnly,
+    /// The request took longer than [`REQUEST_MAX_AGE_NS`] to reach the loop.
+    Stale { age_ms: u32 },
 }
 
 impl fmt::Display for Refusal {
@@ -171,6 +216,17 @@ impl fmt::Display for Refusal {
                 f,
                 "that velocity command has ended (stand, sit, damp, a trip, a newer walk or \
                  its timeout); `himha walk` again"
+            ),
+            Refusal::HeldByOperator => write!(
+                f,
+                "held by the operator: a UAV's docking request waits for the operator's next \
+                 `walk` or `dock on`"
+            ),
+            Refusal::OperatorOnly => write!(f, "only the operator may ask for that"),
+            Refusal::Stale { age_ms } => write!(
+                f,
+                "the request took {age_ms} ms to arrive (more than {} ms): dropped",
+                REQUEST_MAX_AGE_NS / 1_000_000
             ),
         }
     }
@@ -203,12 +259,15 @@ impl fmt::Display for Reply {
 pub struct TickInput<'a> {
     /// The newest valid state (possibly old), if any ever arrived.
     pub state: Option<&'a LowState>,
-    /// Seconds since that state arrived.
+    /// Seconds since that state's datagram reached the machine (its kernel receive stamp).
     pub state_age_s: f32,
-    /// Seconds the robot has left our commands unanswered: from the first command sent after
-    /// the newest state. The robot answers each command, so a stall of our own loop is not
-    /// taken for robot silence.
-    pub silence_s: f32,
+    /// The tick's monotonic time, ns: the velocity hold and the docking lease run on it.
+    pub now_ns: u64,
+    /// Silence (seconds the robot has left our commands unanswered: from the first command
+    /// sent after the newest state; the robot answers each command, so a stall of our own
+    /// loop is not taken for robot silence), the gap since the previous tick, the run of
+    /// refused frames, and whether the state is new.
+    pub watch: Watch,
     /// The newest state frame refused for its content, if any.
     pub bad_frame: Option<BadFrame>,
 }
@@ -248,7 +307,6 @@ pub struct Controller<E> {
     tick: u64,
     mode: Mode,
     mode_ticks: u64,
-    rate_hz: f32,
     decimation: u64,
     pd: PdMode,
     kp: f32,
@@ -271,19 +329,35 @@ pub struct Controller<E> {
     /// Ticks since the policy history was last reset: the policy runs when it is a multiple of
     /// the decimation, so Locomotion <-> Docking keeps the 50 Hz cadence.
     policy_ticks: u64,
-    /// CLI / link velocity command and the tick it lapses.
+    /// CLI / link velocity command and the monotonic time it lapses, ns.
     velocity: [f32; 3],
-    velocity_until: u64,
+    velocity_until_ns: u64,
     command: [f32; 3],
     remote_active: bool,
     max_vel: [f32; 3],
     docking_max_vel: [f32; 3],
-    /// `command.timeout_s`: the longest a velocity request holds.
-    max_hold_ticks: u64,
-    max_lease_ticks: u64,
+    /// `command.timeout_s`: the longest a velocity request holds, ns.
+    max_hold_ns: u64,
+    max_lease_ns: u64,
     remote_enabled: bool,
     remote_deadband: f32,
-    lease_until: u64,
+    lease_until_ns: u64,
+    /// The time of the tick (or request) being handled, monotonic ns.
+    now_ns: u64,
+    /// The operator holds the robot: since `stand`, `sit`, `damp`, a trip or `clear`, until
+    /// the operator's next `walk` or `dock on`, a UAV's docking request is refused.
+    uav_held: bool,
+    /// When the operator last spoke (monotonic ns): a UAV request the link received before
+    /// that never applies.
+    operator_at_ns: u64,
+    /// UAV requests refused because the operator holds the robot.
+    uav_refused: u64,
+    /// Requests dropped for their age.
+    requests_stale: u64,
+    /// Policy steps on a state older than a policy period (the history then holds a repeat).
+    stale_obs: u64,
+    /// One policy period, s.
+    policy_period_s: f32,
     /// The lease as this tick saw it (the snapshot must agree with the command it shows).
     lease_ok: bool,
     /// What the mode asks for (ramp point or policy target) ...
@@ -308,7 +382,6 @@ impl<E: PolicyEngine> Controller<E> {
             tick: 0,
             mode: Mode::Passive,
             mode_ticks: 0,
-            rate_hz,
             decimation: cfg.control_loop.policy_decimation as u64,
             pd: cfg.policy.pd,
             kp: contract.kp,
@@ -331,7 +404,7 @@ impl<E: PolicyEngine> Controller<E> {
             policy_step_ns: None,
             policy_ticks: 0,
             velocity: [0.0; 3],
-            velocity_until: 0,
+            velocity_until_ns: 0,
             command: [0.0; 3],
             remote_active: false,
             max_vel: [c.max_vx_mps, c.max_vy_mps, c.max_wz_radps],
@@ -340,11 +413,18 @@ impl<E: PolicyEngine> Controller<E> {
                 c.docking_max_vy_mps,
                 c.docking_max_wz_radps,
             ],
-            max_hold_ticks: ticks(c.timeout_s),
-            max_lease_ticks: ticks(60.0),
+            max_hold_ns: (c.timeout_s as f64 * 1e9) as u64,
+            max_lease_ns: 60_000_000_000,
             remote_enabled: c.remote_enabled,
             remote_deadband: c.remote_deadband,
-            lease_until: 0,
+            lease_until_ns: 0,
+            now_ns: 0,
+            uav_held: true,
+            operator_at_ns: 0,
+            uav_refused: 0,
+            requests_stale: 0,
+            stale_obs: 0,
+            policy_period_s: cfg.control_loop.policy_decimation as f32 / rate_hz,
             lease_ok: false,
             q_target: default_pose,
             q_sent: default_pose,
@@ -390,7 +470,12 @@ impl<E: PolicyEngine> Controller<E> {
     }
 
     fn lease_valid(&self) -> bool {
-        self.tick < self.lease_until
+        self.now_ns < self.lease_until_ns
+    }
+
+    /// True while the operator holds the robot against the UAV's docking requests.
+    pub fn uav_held(&self) -> bool {
+        self.uav_held
     }
 
     fn enter(&mut self, mode: Mode) {
@@ -404,7 +489,7 @@ impl<E: PolicyEngine> Controller<E> {
 
     fn end_velocity_command(&mut self) {
         self.velocity = [0.0; 3];
-        self.velocity_until = self.tick;
+        self.velocity_until_ns = self.now_ns;
     }
 
     /// Starts a StandUp or SitDown ramp to `to` from `from`, the feed-forward's share of the
@@ -431,20 +516,69 @@ impl<E: PolicyEngine> Controller<E> {
         }
     }
 
-    /// Ticks in `s` seconds (NaN and negative: none), at most `cap`.
-    fn ticks_of(&self, s: f32, cap: u64) -> u64 {
+    /// Nanoseconds in `s` seconds (NaN and negative: none), at most `cap_ns`.
+    fn ns_of(s: f32, cap_ns: u64) -> u64 {
         let s = if s.is_finite() { s.max(0.0) } else { 0.0 };
-        ((s * self.rate_hz).round() as u64).min(cap)
+        // To the microsecond: 0.1 as f32 is not 100 ms and a bit in f64.
+        (((s as f64) * 1e6).round() as u64 * 1000).min(cap_ns)
+    }
+
+    /// Handles one request of the operator's, sent now.
+    pub fn request(&mut self, req: Request, input: &TickInput) -> Reply {
+        self.request_from(&Envelope::operator(req, input.now_ns), input)
     }
 
     /// Handles one request; the answer says what happened or why not.
-    pub fn request(&mut self, req: Request, input: &TickInput) -> Reply {
-        let refused = self.handle(req, input).err();
+    pub fn request_from(&mut self, env: &Envelope, input: &TickInput) -> Reply {
+        self.now_ns = self.now_ns.max(input.now_ns);
+        let req = env.request;
+        let refused = self.admit(env).and_then(|()| self.handle(req, input)).err();
+        if env.source == Source::Operator {
+            match req {
+                // The operator's last word wins: a stop holds the robot whatever its outcome.
+                Request::Stand | Request::Sit | Request::Damp | Request::Clear => {
+                    self.uav_held = true;
+                    self.operator_at_ns = self.now_ns;
+                }
+                Request::Walk { .. } | Request::DockOn { .. } if refused.is_none() => {
+                    self.uav_held = false;
+                    self.operator_at_ns = self.now_ns;
+                }
+                _ => {}
+            }
+        }
         Reply {
             request: req,
             mode: self.mode,
             refused,
         }
+    }
+
+    /// Age and authority: whether a request may be handled at all.
+    fn admit(&mut self, env: &Envelope) -> Result<(), Refusal> {
+        let age_ns = self.now_ns.saturating_sub(env.sent_ns);
+        // Damping is always safe, however late it comes.
+        if env.request != Request::Damp && age_ns > REQUEST_MAX_AGE_NS {
+            self.requests_stale += 1;
+            return Err(Refusal::Stale {
+                age_ms: (age_ns / 1_000_000).min(u32::MAX as u64) as u32,
+            });
+        }
+        if env.source == Source::Uav {
+            match env.request {
+                Request::DockOn { .. } | Request::DockOff => {
+                    let before_operator = env.origin_ns < self.operator_at_ns;
+                    let held = self.uav_held && matches!(env.request, Request::DockOn { .. });
+                    if before_operator || held {
+                        self.uav_refused += 1;
+                        return Err(Refusal::HeldByOperator);
+                    }
+                }
+                Request::Status | Request::Damp => {}
+                _ => return Err(Refusal::OperatorOnly),
+            }
+        }
+        Ok(())
     }
 
     fn handle(&mut self, req: Request, input: &TickInput) -> Result<(), Refusal> {
@@ -464,7 +598,7 @@ impl<E: PolicyEngine> Controller<E> {
             Request::Clear => {
                 self.end_velocity_command();
                 self.supervisor
-                    .clear(input.state, input.silence_s, input.bad_frame.as_ref())
+                    .clear(input.state, input.watch.silence_s, input.bad_frame.as_ref())
                     .map_err(Refusal::CauseRemains)
             }
             _ if self.shutting_down => Err(Refusal::ShuttingDown),
@@ -507,7 +641,7 @@ impl<E: PolicyEngine> Controller<E> {
                     m => return Err(Refusal::NotFrom(m)),
                 }
                 self.velocity = finite_or_zero([vx_mps, vy_mps, wz_radps]);
-                self.velocity_until = self.tick + self.ticks_of(hold_s, self.max_hold_ticks);
+                self.velocity_until_ns = self.now_ns + Self::ns_of(hold_s, self.max_hold_ns);
                 Ok(())
             }
             Request::Renew {
@@ -518,11 +652,11 @@ impl<E: PolicyEngine> Controller<E> {
             } => {
                 let same = finite_or_zero([vx_mps, vy_mps, wz_radps]) == self.velocity;
                 let in_force = matches!(self.mode, Mode::Locomotion | Mode::Docking)
-                    && self.tick < self.velocity_until;
+                    && self.now_ns < self.velocity_until_ns;
                 if !(same && in_force) {
                     return Err(Refusal::NoCommand);
                 }
-                self.velocity_until = self.tick + self.ticks_of(hold_s, self.max_hold_ticks);
+                self.velocity_until_ns = self.now_ns + Self::ns_of(hold_s, self.max_hold_ns);
                 Ok(())
             }
             Request::DockOn { lease_s } => {
@@ -536,12 +670,12 @@ impl<E: PolicyEngine> Controller<E> {
                     Mode::Docking => {}
                     m => return Err(Refusal::NotFrom(m)),
                 }
-                self.lease_until = self.tick + self.ticks_of(lease_s, self.max_lease_ticks);
+                self.lease_until_ns = self.now_ns + Self::ns_of(lease_s, self.max_lease_ns);
                 Ok(())
             }
             Request::DockOff => match self.mode {
                 Mode::Docking => {
-                    self.lease_until = self.tick;
+                    self.lease_until_ns = self.now_ns;
                     self.enter(Mode::Locomotion);
                     Ok(())
                 }
@@ -573,12 +707,13 @@ impl<E: PolicyEngine> Controller<E> {
     pub fn tick(&mut self, input: &TickInput) -> SafeCmd {
         self.policy_ran = false;
         self.policy_step_ns = None;
+        self.now_ns = self.now_ns.max(input.now_ns);
         self.lease_ok = self.lease_valid();
         self.supervisor.check(
             self.tick,
             self.mode.scope(),
             input.state,
-            input.silence_s,
+            &input.watch,
             input.bad_frame.as_ref(),
         );
         if self.supervisor.latched().is_some() && self.mode != Mode::Damping {
@@ -586,18 +721,22 @@ impl<E: PolicyEngine> Controller<E> {
         }
         self.proposal = LowCmd::default();
         if let Some(st) = input.state {
-            self.step_mode(st);
+            self.step_mode(st, input.state_age_s);
         }
         let safe = self.supervisor.approve(self.tick, &self.proposal);
         if self.supervisor.latched().is_some() && self.mode != Mode::Damping {
             self.enter(Mode::Damping);
+        }
+        if self.supervisor.latched().is_some() {
+            // A trip holds the robot against the UAV as the operator's stop does.
+            self.uav_held = true;
         }
         self.tick += 1;
         self.mode_ticks += 1;
         safe
     }
 
-    fn step_mode(&mut self, st: &LowState) {
+    fn step_mode(&mut self, st: &LowState, state_age_s: f32) {
         match self.mode {
             Mode::Passive => {}
             Mode::Damping => self.proposal = *self.supervisor.damping().frame(),
@@ -612,6 +751,10 @@ impl<E: PolicyEngine> Controller<E> {
             Mode::Locomotion | Mode::Docking => {
                 self.update_command(st);
                 if self.policy_ticks.is_multiple_of(self.decimation) {
+                    if state_age_s > self.policy_period_s {
+                        // The history takes the same state twice: counted, shown in status.
+                        self.stale_obs += 1;
+                    }
                     self.run_policy(st);
                 }
                 self.policy_ticks += 1;
@@ -661,7 +804,9 @@ impl<E: PolicyEngine> Controller<E> {
     /// the drive cannot be asked for more than the torque limit.
     fn motor_pd(&mut self, st: &LowState, kp: f32, kd: f32, tau_ff: &Sdk<f32>) {
         self.tau_cmd = *tau_ff;
-        self.q_sent = torque_limited_targets(
+        // Within the target limits even where the measured position is not (a folded leg on
+        // its stop): the supervisor approves no target outside them.
+        self.q_sent = self.limits.clamp_q(&torque_limited_targets(
             &self.q_target,
             &measured_q(st),
             &measured_dq(st),
@@ -669,7 +814,7 @@ impl<E: PolicyEngine> Controller<E> {
             kd,
             tau_ff,
             &self.limits,
-        );
+        ));
         for i in 0..NUM_JOINTS {
             self.proposal.motors[i] = MotorCmd {
                 mode: MODE_SERVO,
@@ -728,7 +873,7 @@ impl<E: PolicyEngine> Controller<E> {
             self.remote_enabled && sticks.iter().any(|s| s.abs() > self.remote_deadband);
         let raw = if self.remote_active {
             std::array::from_fn(|k| sticks[k].clamp(-1.0, 1.0) * limits[k])
-        } else if self.tick < self.velocity_until {
+        } else if self.now_ns < self.velocity_until_ns {
             self.velocity
         } else {
             [0.0; 3]
@@ -754,6 +899,10 @@ impl<E: PolicyEngine> Controller<E> {
         out.trips = self.supervisor.trips();
         out.dry_run = self.supervisor.dry_run() as u8;
         out.state_age_s = input.state_age_s;
+        out.uav_held = self.uav_held as u8;
+        out.uav_refused = self.uav_refused;
+        out.requests_stale = self.requests_stale;
+        out.stale_obs = self.stale_obs;
         out.policy_ran = self.policy_ran as u8;
         out.remote_active = self.remote_active as u8;
         out.command = self.command;

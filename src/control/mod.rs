@@ -12,5 +12,5 @@ pub mod stats;
 pub mod supervisor;
 pub mod timing;
 
-pub use controller::{Controller, Mode, Reply, Request, TickInput};
+pub use controller::{Controller, Envelope, Mode, Reply, Request, Source, TickInput};
 pub use supervisor::{SafeCmd, Supervisor, TripCause};

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use crate::control::controller::{BadFrame, Controller, Reply, Request, TickInput};
+use crate::control::controller::{BadFrame, Controller, Envelope, Reply, TickInput, Watch};
 use crate::control::signals;
 use crate::control::timing::{CONTROL, POLICY, RECEIVE, SEND, SNAPSHOT, TickTiming};
 use crate::ipc::ring::{Consumer, Producer};
@@ -17,7 +17,6 @@ use crate::ipc::types::{LocoState, StateArrival};
 use crate::ipc::wake::{self, Wake};
 use crate::policy::PolicyEngine;
 use crate::robot::udp::{Implausible, RobotLink};
-use crate::robot::wire::LOWCMD_LEN;
 
 /// A tick that starts later than this fraction of a period after its deadline is late.
 pub(crate) const LATE_FRACTION: u64 = 10;
@@ -41,10 +40,8 @@ pub struct LoopCounters {
     pub timings_dropped: u64,
 }
 
-/// Reads CLOCK_MONOTONIC (ns).
-pub fn monotonic_ns() -> u64 {
-    clock_ns(libc::CLOCK_MONOTONIC)
-}
+use crate::ipc::wake::clock_ns;
+pub use crate::ipc::wake::monotonic_ns;
 
 /// Reads CLOCK_THREAD_CPUTIME_ID: the CPU time the calling thread has used (ns). A system call
 /// (no vDSO), unlike the monotonic clock.
@@ -55,16 +52,6 @@ pub fn thread_cpu_ns() -> u64 {
 /// Reads CLOCK_REALTIME (ns since the Unix epoch).
 pub fn realtime_ns() -> u64 {
     clock_ns(libc::CLOCK_REALTIME)
-}
-
-fn clock_ns(clock: libc::clockid_t) -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: ts is a valid out-pointer; these clocks always exist on Linux.
-    unsafe { libc::clock_gettime(clock, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 /// Sleeps until the absolute monotonic time `deadline_ns`.
@@ -96,16 +83,18 @@ pub struct RtLoop<E> {
     /// Signalled once per period, when the robot's answer arrived or the wait for it ended: the
     /// IPC thread then takes the snapshot, the arrival and any replies in one wake-up.
     pub wake: Arc<Wake>,
-    pub requests: Consumer<(u64, Request)>,
+    pub requests: Consumer<(u64, Envelope)>,
+    /// `damp` alone, taken before the other requests: never behind a full queue.
+    pub urgent: Consumer<(u64, Envelope)>,
     pub replies: Producer<(u64, Reply)>,
     /// What each tick cost, for the IPC thread's statistics.
     pub timings: Producer<TickTiming>,
     pub stop: Arc<AtomicBool>,
     /// Ticks to run at most (None = until stopped).
     pub max_ticks: Option<u64>,
-    /// Ticks of damping sent after a stop was asked for, before the loop ends
-    /// (`safety.shutdown_damping_s`).
-    pub shutdown_damping_ticks: u64,
+    /// How long damping goes out after a stop was asked for, before the loop ends
+    /// (`safety.shutdown_damping_s`), ns.
+    pub shutdown_damping_ns: u64,
 }
 
 /// The per-tick state of the loop (kept apart so `tick` can be driven by a test clock).
@@ -118,8 +107,8 @@ pub struct LoopState {
     pub unanswered_since_ns: Option<u64>,
     pub last_state_utc_ns: u64,
     pub snapshot: LocoState,
-    pub frame: [u8; LOWCMD_LEN],
-    pub stopping_since: Option<u64>,
+    /// Monotonic time a stop was asked for, ns.
+    pub stopping_since_ns: Option<u64>,
     /// Monotonic time and kind of the newest state frame refused for its content.
     pub last_bad_frame: Option<(u64, Implausible)>,
     /// How late the current tick woke after its deadline, ns (set by `run`).
@@ -142,8 +131,7 @@ impl LoopState {
             unanswered_since_ns: None,
             last_state_utc_ns: 0,
             snapshot: LocoState::default(),
-            frame: [0; LOWCMD_LEN],
-            stopping_since: None,
+            stopping_since_ns: None,
             last_bad_frame: None,
             late_ns: 0,
             implausible_seen: 0,
@@ -175,13 +163,14 @@ impl<E: PolicyEngine> RtLoop<E> {
             let stop_asked = self.stop.load(Ordering::Relaxed)
                 || signals::received()
                 || self.max_ticks.is_some_and(|m| st.counters.ticks >= m);
-            if stop_asked && st.stopping_since.is_none() {
-                st.stopping_since = Some(st.counters.ticks);
+            if stop_asked && st.stopping_since_ns.is_none() {
+                st.stopping_since_ns = Some(now);
                 self.controller.shutdown();
             }
+            // Time, not ticks: skipped periods do not stretch it.
             if st
-                .stopping_since
-                .is_some_and(|t| st.counters.ticks >= t + self.shutdown_damping_ticks)
+                .stopping_since_ns
+                .is_some_and(|t| now >= t + self.shutdown_damping_ns)
             {
                 break;
             }
@@ -249,9 +238,10 @@ impl<E: PolicyEngine> RtLoop<E> {
     /// One tick at monotonic time `now_ns`.
     pub fn tick(&mut self, st: &mut LoopState, now_ns: u64) {
         let cpu_start_ns = thread_cpu_ns();
-        let period_ns = now_ns - st.prev_tick_ns;
+        let period_ns = now_ns.saturating_sub(st.prev_tick_ns);
         st.prev_tick_ns = now_ns;
-        if self.link.poll() {
+        let fresh = self.link.poll();
+        if fresh {
             st.last_state_ns = Some(now_ns);
             st.last_state_utc_ns = self.link.latest_arrival_utc_ns();
             st.unanswered_since_ns = None;
@@ -267,37 +257,41 @@ impl<E: PolicyEngine> RtLoop<E> {
             age_s: (now_ns - t) as f32 * 1e-9,
             fresh: bad_now,
         });
-        let state_age_s = st.last_state_ns.map_or(0.0, |t| (now_ns - t) as f32 * 1e-9);
+        // The state's age from its datagram's kernel receive stamp (real-time clock), not from
+        // the tick that read it: after a stall of our own it reads as old as it is.
+        let state_age_s = if st.last_state_ns.is_some() {
+            realtime_ns().saturating_sub(st.last_state_utc_ns) as f32 * 1e-9
+        } else {
+            0.0
+        };
         let silence_s = st
             .unanswered_since_ns
-            .map_or(0.0, |t| (now_ns - t) as f32 * 1e-9);
+            .map_or(0.0, |t| now_ns.saturating_sub(t) as f32 * 1e-9);
         let latest = self.link.latest().copied();
         let t_received = monotonic_ns();
         let input = TickInput {
             state: latest.as_ref(),
             state_age_s,
-            silence_s,
+            now_ns,
+            watch: Watch {
+                silence_s,
+                tick_gap_s: period_ns as f32 * 1e-9,
+                bad_frame_run: self.link.bad_frame_run(),
+                fresh,
+            },
             bad_frame,
         };
-        while let Some((id, req)) = self.requests.pop() {
-            let reply = self.controller.request(req, &input);
+        // `damp` first: it never waits behind other requests.
+        while let Some((id, env)) = self.urgent.pop().or_else(|| self.requests.pop()) {
+            let reply = self.controller.request_from(&env, &input);
             if self.replies.push((id, reply)).is_err() {
                 st.counters.replies_dropped += 1;
             }
         }
         let safe = self.controller.tick(&input);
         let t_controlled = monotonic_ns();
-        if safe.frame().encode(&mut st.frame).is_err() {
-            // The supervisor approves only finite frames; this is the last line anyway.
-            let _ = self
-                .controller
-                .supervisor()
-                .damping()
-                .frame()
-                .encode(&mut st.frame);
-        }
         // A send error (robot not listening yet) is counted by the link; the loop goes on.
-        let _ = self.link.send(&st.frame);
+        let _ = self.link.send(&safe);
         let t_sent = monotonic_ns();
         if st.last_state_ns.is_some() && st.unanswered_since_ns.is_none() {
             st.unanswered_since_ns = Some(t_sent);
@@ -326,6 +320,9 @@ impl<E: PolicyEngine> RtLoop<E> {
         s.bad_quaternion = l.bad_quaternion;
         s.sent = l.sent;
         s.send_errors = l.send_errors;
+        s.bad_velocity = l.bad_velocity;
+        s.floods = l.floods;
+        s.bad_frame_run = self.link.bad_frame_run();
         s.period_ns = period_ns.min(u32::MAX as u64) as u32;
         let compute_ns = monotonic_ns().saturating_sub(now_ns);
         s.compute_ns = compute_ns.min(u32::MAX as u64) as u32;

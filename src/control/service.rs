@@ -13,7 +13,7 @@ use std::time::Duration;
 use iceoryx2::port::update_connections::UpdateConnections;
 
 use crate::config::{Config, LoopConfig};
-use crate::control::controller::{Controller, Mode, Reply, Request};
+use crate::control::controller::{Controller, Envelope, Mode, Reply, Request, Source};
 use crate::control::rt::{LoopCounters, RtLoop};
 use crate::control::stats::{Histogram, Percentiles};
 use crate::control::supervisor::TripCause;
@@ -23,7 +23,9 @@ use crate::control::timing::{
 };
 use crate::ipc::ring;
 use crate::ipc::service::{self as ipcsvc, IpcError, PendingCommand};
-use crate::ipc::types::{CommandMsg, LocoState, ReplyMsg, StateArrival, kind};
+use crate::ipc::types::{
+    CommandMsg, LocoState, ReplyMsg, RequestStamp, SOURCE_UAV_LINK, StateArrival, kind,
+};
 use crate::ipc::wake::{self, Wake};
 use crate::policy::contract::PolicyContract;
 use crate::policy::{OnnxPolicy, PolicyLoadError};
@@ -187,7 +189,8 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
     let (snap_tx, snap_rx) = ring::channel::<LocoState>(1024);
     let (arr_tx, arr_rx) = ring::channel::<StateArrival>(256);
     let wake = Arc::new(Wake::new().map_err(ServiceError::Wake)?);
-    let (req_tx, req_rx) = ring::channel::<(u64, Request)>(32);
+    let (req_tx, req_rx) = ring::channel::<(u64, Envelope)>(32);
+    let (urgent_tx, urgent_rx) = ring::channel::<(u64, Envelope)>(8);
     let (rep_tx, rep_rx) = ring::channel::<(u64, Reply)>(32);
     let (timing_tx, timing_rx) = ring::channel::<TickTiming>(1024);
     let ipc_stop = Arc::new(AtomicBool::new(false));
@@ -204,6 +207,7 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
             timings: timing_rx,
             arrivals: arr_rx,
             requests: req_tx,
+            urgent: urgent_tx,
             replies: rep_rx,
             wake: Arc::clone(&wake),
         };
@@ -239,14 +243,14 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
         arrivals: arr_tx,
         wake: Arc::clone(&wake),
         requests: req_rx,
+        urgent: urgent_rx,
         replies: rep_tx,
         timings: timing_tx,
         stop: Arc::clone(&opts.stop),
         max_ticks: opts
             .duration
             .map(|d| (d.as_secs_f64() * cfg.control_loop.rate_hz) as u64),
-        shutdown_damping_ticks: (cfg.safety.shutdown_damping_s as f64 * cfg.control_loop.rate_hz)
-            .round() as u64,
+        shutdown_damping_ns: (cfg.safety.shutdown_damping_s as f64 * 1e9) as u64,
     };
     let loop_cfg = cfg.control_loop.clone();
     let (rt_ready_tx, rt_ready_rx) = mpsc::channel();
@@ -306,6 +310,21 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
     })
 }
 
+/// A decoded request with its source and stamps. Unstamped requests read as sent at 0, so
+/// the loop drops them as stale.
+fn envelope(request: Request, msg: &CommandMsg, stamp: &RequestStamp) -> Envelope {
+    Envelope {
+        request,
+        source: if msg.source == SOURCE_UAV_LINK {
+            Source::Uav
+        } else {
+            Source::Operator
+        },
+        sent_ns: stamp.sent_ns,
+        origin_ns: stamp.origin_ns,
+    }
+}
+
 /// What the IPC thread hands back at the end.
 struct Bridged {
     compute: Histogram,
@@ -325,7 +344,9 @@ struct Queues {
     snapshots: ring::Consumer<LocoState>,
     timings: ring::Consumer<TickTiming>,
     arrivals: ring::Consumer<StateArrival>,
-    requests: ring::Producer<(u64, Request)>,
+    requests: ring::Producer<(u64, Envelope)>,
+    /// `damp` alone, which the loop takes first.
+    urgent: ring::Producer<(u64, Envelope)>,
     replies: ring::Consumer<(u64, Reply)>,
     wake: Arc<Wake>,
 }
@@ -344,6 +365,11 @@ struct Bridge {
     command_ready: ipcsvc::EventListener,
     q: Queues,
     pending: Vec<(u64, PendingCommand)>,
+    /// Requests waiting for room in the loop's queue (a burst): never refused for lack of room;
+    /// iceoryx2 bounds them (clients x active requests each), the loop drops the stale ones.
+    backlog: std::collections::VecDeque<(u64, Envelope)>,
+    /// Requests that had to wait in the backlog.
+    delayed: u64,
     next_id: u64,
     default_lease_s: f32,
     period_ns: u64,
@@ -384,6 +410,8 @@ impl Bridge {
             command_ready,
             q,
             pending: Vec::new(),
+            backlog: std::collections::VecDeque::new(),
+            delayed: 0,
             next_id: 1,
             default_lease_s,
             period_ns,
@@ -459,6 +487,7 @@ impl Bridge {
             };
             self.out.requests += 1;
             let msg = *active.payload();
+            let stamp = *active.user_header();
             let Some(req) = self.decode(&msg) else {
                 let text = format!("unknown request kind {}", msg.kind);
                 tracing::warn!("{text}");
@@ -467,16 +496,32 @@ impl Bridge {
             };
             let id = self.next_id;
             self.next_id += 1;
-            match self.q.requests.push((id, req)) {
-                Ok(()) => self.pending.push((id, active)),
-                Err(_) => {
-                    let _ = active.send_copy(ReplyMsg::new(
-                        false,
-                        self.out.last.mode,
-                        "the control loop is busy: too many requests at once",
-                    ));
+            let env = envelope(req, &msg, &stamp);
+            self.pending.push((id, active));
+            // `damp` goes ahead of everything, and into a queue of its own.
+            if req == Request::Damp {
+                if let Err(e) = self.q.urgent.push((id, env)) {
+                    self.delayed += 1;
+                    self.backlog.push_front(e);
                 }
+            } else if !self.backlog.is_empty() {
+                self.delayed += 1;
+                self.backlog.push_back((id, env));
+            } else if let Err(e) = self.q.requests.push((id, env)) {
+                self.delayed += 1;
+                self.backlog.push_back(e);
             }
+        }
+        while let Some(&(id, env)) = self.backlog.front() {
+            let queue = if env.request == Request::Damp {
+                &mut self.q.urgent
+            } else {
+                &mut self.q.requests
+            };
+            if queue.push((id, env)).is_err() {
+                break;
+            }
+            self.backlog.pop_front();
         }
         while let Some((id, reply)) = self.q.replies.pop() {
             let text = reply.to_string();
@@ -530,8 +575,9 @@ impl Bridge {
 
     fn drain_snapshots(&mut self) -> bool {
         let mut any = false;
-        while let Some(s) = self.q.snapshots.pop() {
+        while let Some(mut s) = self.q.snapshots.pop() {
             any = true;
+            s.requests_delayed = self.delayed;
             if self.publisher.send_copy(s).is_err() {
                 self.publish_errors += 1;
             }

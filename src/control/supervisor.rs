@@ -7,7 +7,7 @@ use std::fmt;
 
 use crate::config::{Config, button_mask};
 use crate::robot::joints::Sdk;
-use crate::robot::udp::Implausible;
+use crate::robot::udp::{Approved, Implausible};
 use crate::robot::wire::{LowCmd, LowState, MotorCmd, NUM_JOINTS, Remote};
 
 /// Which checks apply in a mode.
@@ -53,6 +53,15 @@ pub enum TripCause {
     /// A state frame the robot sent with implausible content: a non-finite value or an IMU
     /// quaternion whose norm is far from 1.
     BadState = 8,
+    /// A measured joint velocity beyond `joints.velocity_limit_radps`.
+    JointVelocity = 9,
+    /// A run of refused frames (CRC, length, level, firmware) with no valid one between.
+    BadFrame = 10,
+    /// A proposed motor command beyond the configured torque, gain or target limits: a fault
+    /// upstream of the supervisor.
+    CommandLimit = 11,
+    /// The loop itself stalled: a gap between two ticks beyond `safety.stall_timeout_ms`.
+    Stall = 12,
 }
 
 impl TripCause {
@@ -66,6 +75,10 @@ impl TripCause {
             TripCause::RemoteEstop => "remote-estop",
             TripCause::CliEstop => "cli-estop",
             TripCause::BadState => "bad-state",
+            TripCause::JointVelocity => "joint-velocity",
+            TripCause::BadFrame => "bad-frame",
+            TripCause::CommandLimit => "command-limit",
+            TripCause::Stall => "stall",
         }
     }
 
@@ -79,9 +92,30 @@ impl TripCause {
             6 => TripCause::RemoteEstop,
             7 => TripCause::CliEstop,
             8 => TripCause::BadState,
+            9 => TripCause::JointVelocity,
+            10 => TripCause::BadFrame,
+            11 => TripCause::CommandLimit,
+            12 => TripCause::Stall,
             _ => return None,
         })
     }
+}
+
+/// Refused frames in a row (no valid state between) that trip `bad-frame` in a moving mode: a
+/// single damaged datagram is noise, three in a row (6 ms at 500 Hz) a broken link.
+pub const BAD_FRAME_RUN: u32 = 3;
+
+/// What the loop saw this tick, beside the state itself.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Watch {
+    /// Seconds the robot has left our commands unanswered.
+    pub silence_s: f32,
+    /// Seconds since the previous tick started (monotonic).
+    pub tick_gap_s: f32,
+    /// Refused frames (CRC, length, level, firmware) since the newest valid state.
+    pub bad_frame_run: u32,
+    /// A new valid state arrived for this tick (PowerProtect counts only those).
+    pub fresh: bool,
 }
 
 /// A latched trip: cause, when, and the value that caused it.
@@ -109,6 +143,14 @@ impl SafeCmd {
         self.0.motors[..NUM_JOINTS]
             .iter()
             .all(|m| m.kp == 0.0 && m.kd > 0.0 && m.tau_nm == 0.0 && m.dq_radps == 0.0)
+    }
+}
+
+impl crate::robot::udp::sealed::Sealed for SafeCmd {}
+
+impl Approved for SafeCmd {
+    fn frame(&self) -> &LowCmd {
+        &self.0
     }
 }
 
@@ -171,6 +213,10 @@ pub struct Supervisor {
     mech_max_rad: Sdk<f32>,
     power_limit_w: f32,
     power_trip_count: u32,
+    velocity_limit_radps: Sdk<f32>,
+    stall_timeout_s: f32,
+    /// What a motor command may ask for: `approve()` holds every proposal to these.
+    limits: CommandLimits,
     estop_mask: u16,
     damping: LowCmd,
     dry_run: bool,
@@ -178,6 +224,51 @@ pub struct Supervisor {
     last_power_w: f32,
     latched: Option<Trip>,
     trips: u32,
+}
+
+/// The configured bounds of a motor command.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct CommandLimits {
+    tau_max_nm: Sdk<f32>,
+    /// Targets with stiffness (Kp > 0) lie within the target limits.
+    q_min_rad: Sdk<f32>,
+    q_max_rad: Sdk<f32>,
+    dq_max_radps: Sdk<f32>,
+    /// The largest gains the configuration uses (stand-up, policy, damping).
+    kp_max: f32,
+    kd_max: f32,
+}
+
+/// Rounding slack of the limits (f32 arithmetic upstream).
+const LIMIT_SLACK: f32 = 1e-4;
+
+impl CommandLimits {
+    /// The first value of `m` (motor `i`) outside the limits, if any.
+    fn violation(&self, i: usize, m: &MotorCmd) -> Option<f32> {
+        if i >= NUM_JOINTS {
+            // The unused slots carry nothing.
+            return [m.tau_nm, m.kp, m.kd].into_iter().find(|v| *v != 0.0);
+        }
+        let within = |v: f32, lo: f32, hi: f32| v >= lo - LIMIT_SLACK && v <= hi + LIMIT_SLACK;
+        let tau = self.tau_max_nm.0[i];
+        if !within(m.tau_nm, -tau, tau) {
+            return Some(m.tau_nm);
+        }
+        if !within(m.kp, 0.0, self.kp_max) {
+            return Some(m.kp);
+        }
+        if !within(m.kd, 0.0, self.kd_max) {
+            return Some(m.kd);
+        }
+        if m.kp > 0.0 && !within(m.q_rad, self.q_min_rad.0[i], self.q_max_rad.0[i]) {
+            return Some(m.q_rad);
+        }
+        let dq = self.dq_max_radps.0[i];
+        if m.kd > 0.0 && !within(m.dq_radps, -dq, dq) {
+            return Some(m.dq_radps);
+        }
+        None
+    }
 }
 
 /// The first joint outside `[lo - widen, hi + widen]`, and its position.
@@ -207,6 +298,18 @@ impl Supervisor {
         let trip_max: [f32; NUM_JOINTS] = std::array::from_fn(|i| {
             (j.limits_rad(i)[1] + tol).min(j.mech_limits_rad(i)[1] - j.stop_margin_rad)
         });
+        let limits = CommandLimits {
+            tau_max_nm: Sdk(j.torque_limit_nm.sdk_array()),
+            q_min_rad: Sdk(std::array::from_fn(|i| j.target_limits_rad(i)[0])),
+            q_max_rad: Sdk(std::array::from_fn(|i| j.target_limits_rad(i)[1])),
+            dq_max_radps: Sdk(j.velocity_limit_radps.sdk_array()),
+            kp_max: cfg.modes.stand_kp.max(cfg.policy.kp),
+            kd_max: cfg
+                .modes
+                .stand_kd
+                .max(cfg.policy.kd)
+                .max(cfg.modes.damping_kd),
+        };
         let mut damping = LowCmd::default();
         for m in damping.motors[..NUM_JOINTS].iter_mut() {
             *m = MotorCmd::damping(cfg.modes.damping_kd);
@@ -222,6 +325,9 @@ impl Supervisor {
             mech_max_rad: Sdk(std::array::from_fn(|i| j.mech_limits_rad(i)[1])),
             power_limit_w: s.power_limit_w,
             power_trip_count: s.power_trip_count,
+            velocity_limit_radps: Sdk(j.velocity_limit_radps.sdk_array()),
+            stall_timeout_s: s.stall_timeout_ms() / 1000.0,
+            limits,
             estop_mask: button_mask(&s.estop_buttons).expect("validated at load"),
             damping,
             dry_run: s.dry_run,
@@ -265,16 +371,18 @@ impl Supervisor {
         [self.trip_min_rad.0[i], self.trip_max_rad.0[i]]
     }
 
-    /// Checks one tick. Silence, bad frames, fall, limits and power only matter in the modes
-    /// that drive the joints. The remote e-stop works in every mode.
+    /// Checks one tick. Silence, bad frames, the loop's own stalls, fall, limits, joint
+    /// velocity and power only matter in the modes that drive the joints. The remote e-stop
+    /// works in every mode.
     pub fn check(
         &mut self,
         tick: u64,
         scope: Scope,
         state: Option<&LowState>,
-        silence_s: f32,
+        watch: &Watch,
         bad: Option<&BadFrame>,
     ) {
+        let silence_s = watch.silence_s;
         let trip = |cause, joint: usize, value: f32| Trip {
             cause,
             tick,
@@ -286,6 +394,15 @@ impl Supervisor {
         {
             self.trip(trip(TripCause::BadState, 255, b.what.value()));
         }
+        if scope != Scope::Idle {
+            // The last command stayed on the motors for the whole gap: damp now.
+            if watch.tick_gap_s > self.stall_timeout_s {
+                self.trip(trip(TripCause::Stall, 255, watch.tick_gap_s));
+            }
+            if watch.bad_frame_run >= BAD_FRAME_RUN {
+                self.trip(trip(TripCause::BadFrame, 255, watch.bad_frame_run as f32));
+            }
+        }
         let Some(st) = state else {
             return;
         };
@@ -293,10 +410,15 @@ impl Supervisor {
         if remote.held(self.estop_mask) {
             self.trip(trip(TripCause::RemoteEstop, 255, remote.buttons as f32));
         }
-        let power: f32 = st.motors[..NUM_JOINTS]
-            .iter()
-            .map(|m| (m.tau_est_nm * m.dq_radps).abs())
-            .sum();
+        // PowerProtect counts states, not ticks: a state repeated through a silence is not news.
+        let power = if watch.fresh {
+            st.motors[..NUM_JOINTS]
+                .iter()
+                .map(|m| (m.tau_est_nm * m.dq_radps).abs())
+                .sum()
+        } else {
+            self.last_power_w
+        };
         self.last_power_w = power;
         if scope == Scope::Idle {
             self.power_counter = 0;
@@ -330,10 +452,17 @@ impl Supervisor {
         if let Some((i, q)) = outside {
             self.trip(trip(TripCause::JointLimit, i, q));
         }
-        if power > self.power_limit_w {
-            self.power_counter += 1;
-        } else {
-            self.power_counter = self.power_counter.saturating_sub(1);
+        let fast =
+            (0..NUM_JOINTS).find(|&i| st.motors[i].dq_radps.abs() > self.velocity_limit_radps.0[i]);
+        if let Some(i) = fast {
+            self.trip(trip(TripCause::JointVelocity, i, st.motors[i].dq_radps));
+        }
+        if watch.fresh {
+            if power > self.power_limit_w {
+                self.power_counter += 1;
+            } else {
+                self.power_counter = self.power_counter.saturating_sub(1);
+            }
         }
         if self.power_counter > self.power_trip_count {
             self.trip(trip(TripCause::Power, 255, power));
@@ -388,8 +517,10 @@ impl Supervisor {
         SafeCmd(self.damping)
     }
 
-    /// Approves a proposed frame: non-finite values trip and become damping; a latched trip
-    /// or dry-run send damping instead of the proposal.
+    /// Approves a proposed frame: non-finite values trip `non-finite`, a torque, gain or
+    /// target beyond the configured limits trips `command-limit` (a fault upstream: nothing is
+    /// clamped here), and both become damping; a latched trip or dry-run send damping instead
+    /// of the proposal.
     pub fn approve(&mut self, tick: u64, proposal: &LowCmd) -> SafeCmd {
         let bad = proposal.motors.iter().position(|m| {
             !(m.q_rad.is_finite()
@@ -406,6 +537,19 @@ impl Supervisor {
                 value: f32::NAN,
             });
         }
+        let beyond = proposal
+            .motors
+            .iter()
+            .enumerate()
+            .find_map(|(i, m)| self.limits.violation(i, m).map(|v| (i, v)));
+        if let Some((motor, value)) = beyond {
+            self.trip(Trip {
+                cause: TripCause::CommandLimit,
+                tick,
+                joint: motor as u8,
+                value,
+            });
+        }
         if self.latched.is_some() || self.dry_run {
             return self.damping();
         }
@@ -416,6 +560,14 @@ impl Supervisor {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn fresh() -> Watch {
+        Watch {
+            tick_gap_s: 0.002,
+            fresh: true,
+            ..Watch::default()
+        }
+    }
 
     fn state(f: impl FnOnce(&mut LowState)) -> LowState {
         let mut st = LowState::default();
@@ -436,13 +588,13 @@ mod tests {
             }
         });
         for tick in 0..5 {
-            s.check(tick, Scope::Policy, Some(&hot), 0.0, None);
+            s.check(tick, Scope::Policy, Some(&hot), &fresh(), None);
             assert!(
                 s.latched().is_none(),
                 "tick {tick}: a short burst is allowed"
             );
         }
-        s.check(5, Scope::Policy, Some(&hot), 0.0, None);
+        s.check(5, Scope::Policy, Some(&hot), &fresh(), None);
         let t = s.latched().expect("tripped");
         assert_eq!(t.cause, TripCause::Power);
         assert!((t.value - 1800.0).abs() < 1.0);
@@ -460,7 +612,7 @@ mod tests {
         let cool = state(|_| {});
         for tick in 0..1000 {
             let st = if tick % 2 == 0 { &hot } else { &cool };
-            s.check(tick, Scope::Policy, Some(st), 0.0, None);
+            s.check(tick, Scope::Policy, Some(st), &fresh(), None);
         }
         assert!(s.latched().is_none());
     }
@@ -476,12 +628,21 @@ mod tests {
                 0.0,
             ]
         });
-        s.check(0, Scope::Idle, Some(&fallen), 10.0, None);
+        s.check(
+            0,
+            Scope::Idle,
+            Some(&fallen),
+            &Watch {
+                silence_s: 10.0,
+                ..fresh()
+            },
+            None,
+        );
         assert!(
             s.latched().is_none(),
             "Passive on a fallen robot: nothing to stop"
         );
-        s.check(1, Scope::Policy, Some(&fallen), 0.0, None);
+        s.check(1, Scope::Policy, Some(&fallen), &fresh(), None);
         assert_eq!(s.latched().unwrap().cause, TripCause::Fall);
         assert!(matches!(
             s.clear(Some(&fallen), 0.0, None),

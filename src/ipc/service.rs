@@ -23,7 +23,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 
-use crate::ipc::types::{CommandMsg, LocoState, PlantTruth, ReplyMsg, StateArrival};
+use crate::ipc::types::{CommandMsg, LocoState, PlantTruth, ReplyMsg, RequestStamp, StateArrival};
+use crate::ipc::wake::monotonic_ns;
 
 pub type StatePublisher = Publisher<ipc::Service, LocoState, ()>;
 pub type StateSubscriber = Subscriber<ipc::Service, LocoState, ()>;
@@ -31,15 +32,15 @@ pub type TruthPublisher = Publisher<ipc::Service, PlantTruth, ()>;
 pub type TruthSubscriber = Subscriber<ipc::Service, PlantTruth, ()>;
 pub type ArrivalPublisher = Publisher<ipc::Service, StateArrival, ()>;
 pub type ArrivalSubscriber = Subscriber<ipc::Service, StateArrival, ()>;
-pub type CommandServer = Server<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
-pub type PendingCommand = ActiveRequest<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
-pub type PendingReply = PendingResponse<ipc::Service, CommandMsg, (), ReplyMsg, ()>;
+pub type CommandServer = Server<ipc::Service, CommandMsg, RequestStamp, ReplyMsg, ()>;
+pub type PendingCommand = ActiveRequest<ipc::Service, CommandMsg, RequestStamp, ReplyMsg, ()>;
+pub type PendingReply = PendingResponse<ipc::Service, CommandMsg, RequestStamp, ReplyMsg, ()>;
 pub type EventNotifier = Notifier<ipc::Service>;
 pub type EventListener = Listener<ipc::Service>;
 
 /// A client of the command service that wakes the service after each request.
 pub struct CommandClient {
-    client: Client<ipc::Service, CommandMsg, (), ReplyMsg, ()>,
+    client: Client<ipc::Service, CommandMsg, RequestStamp, ReplyMsg, ()>,
     /// None if the event could not be opened: requests then wait for the service's next
     /// wake-up (at most one loop period).
     ready: Option<EventNotifier>,
@@ -52,10 +53,26 @@ impl std::fmt::Debug for CommandClient {
 }
 
 impl CommandClient {
-    /// Sends a request and notifies `command_ready` (a failed notification only delays the
-    /// request to the service's next wake-up, at most one loop period).
+    /// Sends a request stamped now and notifies `command_ready` (a failed notification only
+    /// delays the request to the service's next wake-up, at most one loop period).
     pub fn send_copy(&self, msg: CommandMsg) -> Result<PendingReply, RequestSendError> {
-        let pending = self.client.send_copy(msg)?;
+        self.send_stamped(msg, monotonic_ns())
+    }
+
+    /// Sends a request on behalf of one that reached himha at monotonic `origin_ns` (the UAV
+    /// link: when the UAV's request arrived), stamped with the send time.
+    pub fn send_stamped(
+        &self,
+        msg: CommandMsg,
+        origin_ns: u64,
+    ) -> Result<PendingReply, RequestSendError> {
+        let mut request = self.client.loan_uninit()?;
+        let sent_ns = monotonic_ns();
+        *request.user_header_mut() = RequestStamp {
+            sent_ns,
+            origin_ns: origin_ns.min(sent_ns),
+        };
+        let pending = request.write_payload(msg).send()?;
         if let Some(ready) = &self.ready {
             let _ = ready.notify();
         }
@@ -173,7 +190,9 @@ pub fn clear_listener(listener: &EventListener) {
 const STATE_HISTORY: usize = 1;
 const STATE_BUFFER: usize = 512;
 const MAX_SUBSCRIBERS: usize = 8;
-const MAX_CLIENTS: usize = 16;
+/// Room for many short-lived CLI processes at once (a `himha damp` must find a slot beside a
+/// burst of others), the link and the recorder.
+const MAX_CLIENTS: usize = 64;
 
 /// A publisher of `T` on `name` that never waits: a late subscriber gets the newest sample, a
 /// slow one loses its oldest (safe overflow). `what` names the service in errors.
@@ -308,6 +327,7 @@ pub fn command_server(
     let svc = node
         .service_builder(&service_name(instance, "command")?)
         .request_response::<CommandMsg, ReplyMsg>()
+        .request_user_header::<RequestStamp>()
         .max_clients(MAX_CLIENTS)
         .max_servers(1)
         .max_active_requests_per_client(4)
@@ -325,6 +345,7 @@ pub fn command_client(
     let svc = match node
         .service_builder(&service_name(instance, "command")?)
         .request_response::<CommandMsg, ReplyMsg>()
+        .request_user_header::<RequestStamp>()
         .open()
     {
         Ok(svc) => svc,

@@ -11,7 +11,7 @@ pub const REPLY_TEXT_LEN: usize = 192;
 /// The service's state after one tick. Published every tick.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("himha::LocoState_v2")]
+#[type_name("himha::LocoState_v3")]
 pub struct LocoState {
     /// Loop tick (2 ms at 500 Hz) since the service started.
     pub tick: u64,
@@ -42,7 +42,9 @@ pub struct LocoState {
     pub policy_ran: u8,
     /// 1 if the remote's sticks drive the velocity command.
     pub remote_active: u8,
-    pub _pad: [u8; 1],
+    /// 1 while the operator holds the robot: a UAV's docking requests are refused until the
+    /// operator's next `walk` or `dock on`.
+    pub uav_held: u8,
     pub trip_value: f32,
     pub trips: u32,
     pub state_age_s: f32,
@@ -89,6 +91,21 @@ pub struct LocoState {
     pub bad_quaternion: u64,
     pub sent: u64,
     pub send_errors: u64,
+    /// State frames with a joint velocity no joint can have.
+    pub bad_velocity: u64,
+    /// Drains of the socket that stopped at their cap with datagrams waiting.
+    pub floods: u64,
+    /// Refused frames (length, level, CRC, firmware) since the newest valid state.
+    pub bad_frame_run: u32,
+    pub _pad2: u32,
+    /// UAV requests refused because the operator holds the robot.
+    pub uav_refused: u64,
+    /// Requests dropped because they took too long to reach the loop.
+    pub requests_stale: u64,
+    /// Requests the IPC thread could not hand to the loop at once (they wait, never refused).
+    pub requests_delayed: u64,
+    /// Policy steps on a state older than a policy period.
+    pub stale_obs: u64,
 }
 
 impl Default for LocoState {
@@ -110,7 +127,7 @@ impl Default for LocoState {
             robot_ok: 0,
             policy_ran: 0,
             remote_active: 0,
-            _pad: [0],
+            uav_held: 0,
             trip_value: 0.0,
             trips: 0,
             state_age_s: 0.0,
@@ -146,6 +163,14 @@ impl Default for LocoState {
             bad_quaternion: 0,
             sent: 0,
             send_errors: 0,
+            bad_velocity: 0,
+            floods: 0,
+            bad_frame_run: 0,
+            _pad2: 0,
+            uav_refused: 0,
+            requests_stale: 0,
+            requests_delayed: 0,
+            stale_obs: 0,
         }
     }
 }
@@ -175,6 +200,23 @@ pub struct StateArrival {
     /// The policy's newest body-frame velocity estimate (last tick's), m/s.
     pub est_vel_mps: [f32; 3],
 }
+
+/// The request's user header on the command service, written by
+/// `ipc::service::CommandClient`: when the request was sent, and when what it carries first
+/// reached himha (the UAV link: the UAV's own request).
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("himha::RequestStamp_v1")]
+pub struct RequestStamp {
+    /// CLOCK_MONOTONIC at the send, ns (0: unstamped).
+    pub sent_ns: u64,
+    /// CLOCK_MONOTONIC when the request first reached himha, ns.
+    pub origin_ns: u64,
+}
+
+/// Who asks, in [`CommandMsg::source`].
+pub const SOURCE_CLI: u32 = 0;
+pub const SOURCE_UAV_LINK: u32 = 1;
 
 /// Request kinds on the command service.
 pub mod kind {

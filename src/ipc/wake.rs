@@ -2,11 +2,27 @@
 //! waits on (beside other file descriptors, e.g. iceoryx2 listeners), and [`wait_readable`] over
 //! a set of descriptors. `signal` is one `write(2)` of 8 bytes: no allocation, no lock, and it
 //! never waits (a saturated counter means a wake-up is pending anyway), so the real-time thread
-//! may call it.
+//! may call it. The clocks every process stamps its wake-ups and requests with live here too.
 
 use std::io;
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
 use std::time::Duration;
+
+/// Reads CLOCK_MONOTONIC (ns): one clock for every process on the machine.
+pub fn monotonic_ns() -> u64 {
+    clock_ns(libc::CLOCK_MONOTONIC)
+}
+
+/// Reads a clock (ns; vDSO for the monotonic and real-time clocks).
+pub(crate) fn clock_ns(clock: libc::clockid_t) -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: ts is a valid out-pointer; the clocks asked for always exist on Linux.
+    unsafe { libc::clock_gettime(clock, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
 
 /// A counting wake-up; many signals before one wait wake the waiter once.
 #[derive(Debug)]

@@ -41,6 +41,13 @@ pub struct DockingStatus {
     /// queue full) or the service refused.
     pub requests_received: u64,
     pub requests_rejected: u64,
+    /// The operator holds the robot (after `stand`, `sit`, `damp`, a trip or `clear`): docking
+    /// requests are refused until the operator's next `walk` or `dock on`.
+    #[serde(default)]
+    pub held_by_operator: bool,
+    /// Why docking requests are refused now, for the UAV to read (null: they are not).
+    #[serde(default)]
+    pub refusal: Option<String>,
 }
 
 /// How the status travels.
@@ -109,6 +116,8 @@ mod tests {
             est_vel_mps: [0.1, 0.0, 0.0],
             requests_received: 3,
             requests_rejected: 0,
+            held_by_operator: false,
+            refusal: None,
         };
         for f in [StatusFormat::Json, StatusFormat::RosString] {
             let b = s.encode(f, Vec::new());

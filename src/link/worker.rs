@@ -17,7 +17,8 @@ use crate::control::Mode;
 use crate::ipc::service::{
     self as ipcsvc, ArrivalSubscriber, CommandClient, EventListener, PendingReply, StateSubscriber,
 };
-use crate::ipc::types::{CommandMsg, LocoState, StateArrival, kind};
+use crate::ipc::types::{CommandMsg, LocoState, SOURCE_UAV_LINK, StateArrival, kind};
+use crate::ipc::wake::monotonic_ns;
 use crate::ipc::wake::{self, Wake};
 use crate::link::calm::{CalmParams, CalmWindow, roll_pitch};
 use crate::link::cdr::{Imu, Stamp, TwistStamped};
@@ -26,8 +27,9 @@ use crate::link::{
     Counters, LinkError, LinkReport, Outputs, UavRequest, attachment, utc_now_ns, worth_logging,
 };
 
-/// Who asks, in [`CommandMsg::source`].
-const SOURCE_UAV_LINK: u32 = 1;
+/// The status's refusal while the operator holds the robot.
+const HELD_BY_OPERATOR: &str = "held by the operator: docking requests are refused until the \
+     operator's next walk or dock on";
 /// How often a missing IPC service is looked for.
 const IPC_RETRY: Duration = Duration::from_millis(200);
 /// No new state for this long: the service is gone (for the status and the counts).
@@ -356,6 +358,7 @@ impl Link {
             + Counters::get(&c.queue_full)
             + self.report.refused;
         let p = self.calm.params();
+        let held = s.is_some_and(|s| s.uav_held != 0);
         let st = DockingStatus {
             seq: self.seq[2],
             stamp_ns: s.map_or(0, |s| s.state_utc_ns),
@@ -378,6 +381,8 @@ impl Link {
             est_vel_mps: s.map_or([0.0; 3], |s| s.est_vel_mps),
             requests_received: received,
             requests_rejected: rejected,
+            held_by_operator: held,
+            refusal: held.then(|| HELD_BY_OPERATOR.to_owned()),
         };
         self.put(2, st.encode(self.format, Vec::with_capacity(STATUS_BYTES)));
     }
@@ -730,7 +735,12 @@ impl Forwarder {
                         0.0,
                     ],
                 };
-                match client.send_copy(msg) {
+                // The service compares when the UAV asked with when the operator last spoke.
+                let age_ns = Instant::now()
+                    .saturating_duration_since(q.received)
+                    .as_nanos();
+                let origin_ns = monotonic_ns().saturating_sub(age_ns as u64);
+                match client.send_stamped(msg, origin_ns) {
                     Ok(p) if p.number_of_server_connections() == 0 => {
                         // Nobody serves the requests (yet): keep it and try again soon.
                         q.next_attempt = now + Duration::from_millis(50);

@@ -9,10 +9,26 @@ use std::os::fd::AsRawFd;
 
 use std::fmt;
 
-use crate::robot::wire::{DecodeError, LOWCMD_LEN, LowState};
+use crate::robot::wire::{DecodeError, LOWCMD_LEN, LowCmd, LowState};
+
+/// A command frame cleared for the wire: [`RobotLink::send`] takes nothing else. Sealed within
+/// the crate; the safety supervisor's `SafeCmd` is the one implementation.
+pub trait Approved: sealed::Sealed {
+    fn frame(&self) -> &LowCmd;
+}
+
+pub(crate) mod sealed {
+    pub trait Sealed {}
+}
 
 /// An IMU quaternion whose norm is further than this from 1 is not an attitude.
 pub const QUATERNION_NORM_TOLERANCE: f32 = 0.1;
+/// A measured joint speed beyond this is no measurement: the Aliengo's joints reach about
+/// 20 rad/s, and the configured limit (`joints.velocity_limit_radps`) trips well before.
+pub const MAX_PLAUSIBLE_DQ_RADPS: f32 = 100.0;
+/// The most datagrams one drain reads: a flood from the robot's address must not hold the
+/// loop (the robot sends one per command; the rest waits for the next drain).
+pub const MAX_DATAGRAMS_PER_DRAIN: u64 = 32;
 
 /// Why a well-formed state frame (length, level and CRC fine) was still refused.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -21,6 +37,8 @@ pub enum Implausible {
     NonFinite,
     /// The IMU quaternion's norm (all zeros: 0).
     QuaternionNorm(f32),
+    /// A joint velocity no joint can have (rad/s, beyond [`MAX_PLAUSIBLE_DQ_RADPS`]).
+    JointVelocity(f32),
 }
 
 impl Implausible {
@@ -29,6 +47,7 @@ impl Implausible {
         match self {
             Implausible::NonFinite => f32::NAN,
             Implausible::QuaternionNorm(n) => n,
+            Implausible::JointVelocity(dq) => dq,
         }
     }
 
@@ -44,7 +63,15 @@ impl Implausible {
             .map(|v| v * v)
             .sum::<f32>()
             .sqrt();
-        ((n - 1.0).abs() > QUATERNION_NORM_TOLERANCE).then_some(Implausible::QuaternionNorm(n))
+        if (n - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+            return Some(Implausible::QuaternionNorm(n));
+        }
+        state
+            .motors
+            .iter()
+            .map(|m| m.dq_radps)
+            .find(|dq| dq.abs() > MAX_PLAUSIBLE_DQ_RADPS)
+            .map(Implausible::JointVelocity)
     }
 }
 
@@ -53,6 +80,7 @@ impl fmt::Display for Implausible {
         match self {
             Implausible::NonFinite => write!(f, "a non-finite value"),
             Implausible::QuaternionNorm(n) => write!(f, "IMU quaternion norm {n:.3}, not 1"),
+            Implausible::JointVelocity(dq) => write!(f, "a joint velocity of {dq:.0} rad/s"),
         }
     }
 }
@@ -69,6 +97,10 @@ pub struct LinkStats {
     pub non_finite: u64,
     /// Frames whose IMU quaternion is not of unit length.
     pub bad_quaternion: u64,
+    /// Frames with a joint velocity no joint can have.
+    pub bad_velocity: u64,
+    /// Drains that stopped at [`MAX_DATAGRAMS_PER_DRAIN`] with datagrams still waiting.
+    pub floods: u64,
     /// Valid states that a newer one in the same drain made obsolete.
     pub superseded: u64,
     pub recv_errors: u64,
@@ -84,7 +116,7 @@ impl LinkStats {
 
     /// Well-formed frames refused for their content ([`Implausible`]).
     pub fn implausible(&self) -> u64 {
-        self.non_finite + self.bad_quaternion
+        self.non_finite + self.bad_quaternion + self.bad_velocity
     }
 }
 
@@ -105,6 +137,9 @@ pub struct RobotLink {
     stats: LinkStats,
     last_error: Option<DecodeError>,
     last_implausible: Option<Implausible>,
+    /// Frames refused for their form (length, level, CRC, firmware) since the newest valid
+    /// state.
+    bad_run: u32,
 }
 
 impl RobotLink {
@@ -136,6 +171,7 @@ impl RobotLink {
             stats: LinkStats::default(),
             last_error: None,
             last_implausible: None,
+            bad_run: 0,
         })
     }
 
@@ -161,6 +197,10 @@ impl RobotLink {
     pub fn drain(&mut self) -> u64 {
         let before = self.stats.datagrams;
         loop {
+            if self.stats.datagrams - before >= MAX_DATAGRAMS_PER_DRAIN {
+                self.stats.floods += 1;
+                break;
+            }
             let (n, stamp) = match self.recv() {
                 Ok(r) => r,
                 Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
@@ -181,11 +221,13 @@ impl RobotLink {
                         self.latest_arrival_utc_ns = stamp;
                         self.stats.accepted += 1;
                         self.fresh = true;
+                        self.bad_run = 0;
                     }
                     Some(what) => {
                         match what {
                             Implausible::NonFinite => self.stats.non_finite += 1,
                             Implausible::QuaternionNorm(_) => self.stats.bad_quaternion += 1,
+                            Implausible::JointVelocity(_) => self.stats.bad_velocity += 1,
                         }
                         self.last_implausible = Some(what);
                     }
@@ -198,6 +240,7 @@ impl RobotLink {
                         DecodeError::OldFirmware => self.stats.old_firmware += 1,
                     }
                     self.last_error = Some(e);
+                    self.bad_run = self.bad_run.saturating_add(1);
                 }
             }
         }
@@ -262,6 +305,12 @@ impl RobotLink {
         &self.stats
     }
 
+    /// Frames refused for their form (length, level, CRC, firmware) since the newest valid
+    /// state: a run of them is a broken link, not silence.
+    pub fn bad_frame_run(&self) -> u32 {
+        self.bad_run
+    }
+
     /// The most recent frame refused for its content.
     pub fn last_implausible(&self) -> Option<Implausible> {
         self.last_implausible
@@ -272,8 +321,20 @@ impl RobotLink {
         self.last_error
     }
 
-    /// Sends one encoded command frame.
-    pub fn send(&mut self, frame: &[u8; LOWCMD_LEN]) -> io::Result<()> {
+    /// Encodes and sends one approved command frame.
+    pub fn send(&mut self, cmd: &impl Approved) -> io::Result<()> {
+        let mut frame = [0; LOWCMD_LEN];
+        if let Err(e) = cmd.frame().encode(&mut frame) {
+            // Approval means finite values: never here, and never a half-encoded frame out.
+            self.stats.send_errors += 1;
+            return Err(io::Error::new(io::ErrorKind::InvalidData, e.to_string()));
+        }
+        self.send_unsupervised(&frame)
+    }
+
+    /// Sends raw bytes, no supervisor asked: for tools and tests that speak to a plant. The
+    /// service's loop sends only through [`RobotLink::send`].
+    pub fn send_unsupervised(&mut self, frame: &[u8; LOWCMD_LEN]) -> io::Result<()> {
         match self.socket.send(frame) {
             Ok(_) => {
                 self.stats.sent += 1;
