@@ -138,6 +138,9 @@ fn reading_the_answer_between_ticks_changes_no_command() {
     };
     cfg.safety.silence_timeout_ms = 1000.0;
     cfg.modes.stand_duration_s = 0.2;
+    // The velocity hold runs on the clock, and the two loops tick at different moments: a
+    // hold longer than the test keeps the command the same in both.
+    cfg.command.timeout_s = 30.0;
     // `early` waits for each answer and hands it over at once; `at_tick` leaves it in the
     // socket until its next tick, as the loop did before.
     let mut early = Side::new(&cfg);

@@ -7,8 +7,10 @@ use std::path::PathBuf;
 use himha::config::{Config, PdMode};
 use std::cell::Cell;
 
-use himha::control::controller::{BadFrame, ClearRefusal, Refusal, TickInput, Watch};
-use himha::control::{Controller, Mode, Request, TripCause};
+use himha::control::controller::{
+    BadFrame, ClearRefusal, REQUEST_MAX_AGE_NS, Refusal, TickInput, Watch,
+};
+use himha::control::{Controller, Envelope, Mode, Reply, Request, Source, TripCause};
 use himha::ipc::types::LocoState;
 use himha::policy::OnnxPolicy;
 use himha::robot::udp::Implausible;
@@ -783,4 +785,97 @@ fn a_custom_joint_order_reaches_the_observation_and_the_targets() {
     for i in 0..12 {
         assert!((obs[33 + i] - a[i]).abs() < 1e-6, "last action[{i}]");
     }
+}
+
+/// A UAV's docking request through the link: received by the link at `origin_ns`, sent now.
+fn uav(c: &mut Controller<OnnxPolicy>, st: &LowState, r: Request, origin_ns: u64) -> Reply {
+    let env = Envelope {
+        request: r,
+        source: Source::Uav,
+        sent_ns: now_ns(),
+        origin_ns,
+    };
+    c.request_from(&env, &input(st))
+}
+
+#[test]
+fn the_operator_outranks_the_uav_and_an_older_uav_request_never_applies() {
+    let mut c = controller();
+    let st = standing();
+    stood(&mut c, &st);
+    // From the still stand the UAV is held off; the operator's `dock on` is not.
+    let r = uav(&mut c, &st, DOCK, now_ns());
+    assert_eq!(r.refused, Some(Refusal::HeldByOperator), "{r}");
+    assert_eq!(c.mode(), Mode::StandUp);
+    assert!(c.uav_held());
+    // Only docking is the UAV's to ask for.
+    assert_eq!(
+        uav(&mut c, &st, WALK, now_ns()).refused,
+        Some(Refusal::OperatorOnly)
+    );
+    // Received by the link before the operator's walk, delivered after it: refused.
+    let before_walk = now_ns();
+    ticks(&mut c, &st, 5);
+    accepted(&mut c, &st, WALK);
+    assert!(!c.uav_held());
+    ticks(&mut c, &st, 5);
+    let r = uav(&mut c, &st, DOCK, before_walk);
+    assert_eq!(r.refused, Some(Refusal::HeldByOperator), "{r}");
+    assert_eq!(c.mode(), Mode::Locomotion);
+    // A new one docks.
+    let r = uav(&mut c, &st, DOCK, now_ns());
+    assert!(r.refused.is_none(), "{r}");
+    assert_eq!(c.mode(), Mode::Docking);
+    // A trip holds it too, and so do clear and stand after it.
+    accepted(&mut c, &st, Request::Damp);
+    ticks(&mut c, &st, 5);
+    accepted(&mut c, &st, Request::Clear);
+    stood(&mut c, &st);
+    assert!(c.uav_held());
+    assert_eq!(
+        uav(&mut c, &st, DOCK, now_ns()).refused,
+        Some(Refusal::HeldByOperator)
+    );
+    let mut snap = LocoState::default();
+    c.snapshot(&input(&st), &mut snap);
+    assert_eq!(snap.uav_held, 1);
+    assert_eq!(snap.uav_refused, 3);
+}
+
+#[test]
+fn the_docking_lease_runs_on_time_not_on_ticks() {
+    let mut c = controller();
+    let st = standing();
+    stood(&mut c, &st);
+    accepted(&mut c, &st, WALK);
+    accepted(&mut c, &st, Request::DockOn { lease_s: 1.0 });
+    ticks(&mut c, &st, 10);
+    let mut snap = LocoState::default();
+    c.snapshot(&input(&st), &mut snap);
+    assert_eq!(snap.lease_valid, 1);
+    // One tick, 1.5 s later (the loop stalled): the lease has run out.
+    advance(1_500_000_000);
+    c.tick(&input(&st));
+    c.snapshot(&input(&st), &mut snap);
+    assert_eq!((snap.lease_valid, snap.lease_expired), (0, 1));
+    assert_eq!(snap.command, [0.0; 3]);
+}
+
+#[test]
+fn a_request_older_than_its_bound_is_dropped_but_damp_never() {
+    let mut c = controller();
+    let st = standing();
+    let old = |r| Envelope {
+        sent_ns: now_ns() - REQUEST_MAX_AGE_NS - 1_000_000,
+        ..Envelope::operator(r, now_ns())
+    };
+    let r = c.request_from(&old(Request::Stand), &input(&st));
+    assert!(
+        matches!(r.refused, Some(Refusal::Stale { age_ms: 501 })),
+        "{r}"
+    );
+    assert_eq!(c.mode(), Mode::Passive);
+    let r = c.request_from(&old(Request::Damp), &input(&st));
+    assert!(r.refused.is_none(), "{r}");
+    assert_eq!(c.mode(), Mode::Damping);
 }

@@ -1077,3 +1077,54 @@ fn client_mode_reaches_a_router_that_comes_up_later() {
     drop(sub);
     let _ = router.close().wait();
 }
+
+#[test]
+fn after_stand_the_uav_is_held_off_and_reads_why_in_its_status() {
+    let port = free_port();
+    let cfg = test_config(&format!("tcp/127.0.0.1:{port}"));
+    let link = Link::start(&cfg);
+    let service = Service::start(&cfg);
+    let mut obs = Observer::connect(&cfg.ipc.instance);
+    let uav = Uav::connect(&format!("tcp/127.0.0.1:{port}"), None);
+    obs.stand_and_walk(0.2);
+    let r = obs.call(kind::STAND, [0.0; 4]);
+    assert!(r.accepted != 0, "stand: {}", r.text());
+    obs.wait("the still stand", Duration::from_secs(5), |s| {
+        s.mode == Mode::StandUp as u8 && s.ramp_done != 0
+    });
+
+    // The UAV asks to dock at 10 Hz: refused, and its status says why.
+    let (refreshing, refresher) = uav.keep_docking();
+    let st = uav
+        .status
+        .wait_status("held by the operator", Duration::from_secs(3), |s| {
+            s.held_by_operator
+                && s.refusal
+                    .as_deref()
+                    .is_some_and(|r| r.contains("held by the operator"))
+                && s.requests_rejected > 0
+        });
+    assert_eq!(st.mode, "StandUp");
+    assert!(!st.docking && !st.ready);
+    std::thread::sleep(Duration::from_secs(2));
+    let s = obs.latest().unwrap();
+    assert_eq!(s.mode, Mode::StandUp as u8, "{}", describe(&s));
+    assert_eq!(s.uav_held, 1);
+    assert!(s.uav_refused >= 10, "{} refused", s.uav_refused);
+
+    // The operator walks: the same requests dock, and the status no longer refuses.
+    let r = obs.call(kind::WALK, [0.2, 0.0, 0.0, 120.0]);
+    assert!(r.accepted != 0, "walk: {}", r.text());
+    obs.wait("Docking", Duration::from_secs(3), |s| {
+        s.mode == Mode::Docking as u8
+    });
+    uav.status
+        .wait_status("docking, not held", Duration::from_secs(2), |s| {
+            s.docking && !s.held_by_operator && s.refusal.is_none()
+        });
+    refreshing.store(false, Ordering::Relaxed);
+    refresher.join().unwrap();
+    link.stop();
+    service.stop();
+    uav.close();
+}

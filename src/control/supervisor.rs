@@ -604,16 +604,132 @@ mod tests {
     #[test]
     fn power_bursts_that_cool_down_do_not_trip() {
         let mut s = Supervisor::new(&Config::default());
-        let hot = state(|st| st.motors[0].tau_est_nm = 30.0);
+        // 70 N·m at 15 rad/s: 1050 W, within the joint's speed limit.
+        let hot = state(|st| st.motors[0].tau_est_nm = 70.0);
         let hot = state(|st| {
             *st = hot;
-            st.motors[0].dq_radps = 40.0;
+            st.motors[0].dq_radps = 15.0;
         });
         let cool = state(|_| {});
         for tick in 0..1000 {
             let st = if tick % 2 == 0 { &hot } else { &cool };
             s.check(tick, Scope::Policy, Some(st), &fresh(), None);
         }
+        assert!(s.latched().is_none());
+    }
+
+    #[test]
+    fn approve_holds_every_command_to_the_configured_limits() {
+        let cfg = Config::default();
+        let stand = |i: usize| MotorCmd {
+            mode: crate::robot::wire::MODE_SERVO,
+            q_rad: [0.0, 0.8, -1.5][i % 3],
+            dq_radps: 0.0,
+            tau_nm: 0.0,
+            kp: cfg.modes.stand_kp,
+            kd: cfg.modes.stand_kd,
+            reserve: [0; 3],
+        };
+        let mut good = LowCmd::default();
+        for i in 0..NUM_JOINTS {
+            good.motors[i] = stand(i);
+        }
+        good.motors[2].tau_nm = -44.4; // the calf's limit exactly
+        let mut torque = good;
+        for i in 0..NUM_JOINTS {
+            torque.motors[i] = MotorCmd::torque(if i == 7 { 35.0 } else { -10.0 });
+        }
+        for ok in [
+            good,
+            torque,
+            LowCmd::default(),
+            *Supervisor::new(&cfg).damping().frame(),
+        ] {
+            let mut s = Supervisor::new(&cfg);
+            assert!(s.approve(0, &ok) == SafeCmd(ok), "{:?}", ok.motors[0]);
+            assert!(s.latched().is_none());
+        }
+        type Spoil = fn(&mut MotorCmd);
+        let beyond: [(usize, Spoil); 7] = [
+            (1, |m| m.tau_nm = 35.4),   // thigh limit 35.278
+            (5, |m| m.kp = 200.0),      // above stand_kp and policy kp
+            (8, |m| m.kd = 25.0),       // above every configured kd
+            (11, |m| m.q_rad = -2.7),   // calf target limit -2.675
+            (0, |m| m.q_rad = 1.2),     // hip target limit 0.873 (right hip mirrored)
+            (4, |m| m.dq_radps = 30.0), // beyond the thigh's 20 rad/s
+            (15, |m| m.tau_nm = 1.0),   // an unused slot
+        ];
+        for (motor, spoil) in beyond {
+            let mut s = Supervisor::new(&cfg);
+            let mut bad = good;
+            spoil(&mut bad.motors[motor]);
+            assert!(s.approve(3, &bad).is_damping(), "motor {motor}");
+            let t = s.latched().expect("tripped");
+            assert_eq!(
+                (t.cause, t.joint as usize),
+                (TripCause::CommandLimit, motor)
+            );
+            assert_eq!(t.cause.name(), "command-limit");
+        }
+    }
+
+    #[test]
+    fn power_protect_counts_fresh_states_not_ticks() {
+        let mut s = Supervisor::new(&Config::default());
+        let hot = state(|st| {
+            for m in st.motors[..NUM_JOINTS].iter_mut() {
+                m.tau_est_nm = 30.0;
+                m.dq_radps = 5.0;
+            }
+        });
+        s.check(0, Scope::Policy, Some(&hot), &fresh(), None);
+        // The same state, repeated through 100 ticks of a (short) silence: one count.
+        let stale = Watch {
+            fresh: false,
+            ..fresh()
+        };
+        for tick in 1..100 {
+            s.check(tick, Scope::Policy, Some(&hot), &stale, None);
+        }
+        assert!(s.latched().is_none());
+    }
+
+    #[test]
+    fn a_joint_too_fast_a_run_of_bad_frames_and_a_stall_trip_only_in_moving_modes() {
+        let fast = state(|st| st.motors[5].dq_radps = -16.0); // the calf's limit: 15.89
+        let cases: [(LowState, Watch, TripCause); 3] = [
+            (fast, fresh(), TripCause::JointVelocity),
+            (
+                state(|_| {}),
+                Watch {
+                    bad_frame_run: BAD_FRAME_RUN,
+                    ..fresh()
+                },
+                TripCause::BadFrame,
+            ),
+            (
+                state(|_| {}),
+                Watch {
+                    tick_gap_s: 0.021, // the silence timeout, 20 ms, is the stall's default
+                    ..fresh()
+                },
+                TripCause::Stall,
+            ),
+        ];
+        for (st, watch, cause) in cases {
+            let mut s = Supervisor::new(&Config::default());
+            s.check(0, Scope::Idle, Some(&st), &watch, None);
+            assert!(s.latched().is_none(), "{cause:?} in Passive");
+            s.check(1, Scope::Ramp, Some(&st), &watch, None);
+            assert_eq!(s.latched().map(|t| t.cause), Some(cause));
+        }
+        let mut s = Supervisor::new(&Config::default());
+        let almost = Watch {
+            tick_gap_s: 0.019,
+            bad_frame_run: BAD_FRAME_RUN - 1,
+            ..fresh()
+        };
+        s.check(0, Scope::Policy, Some(&state(|_| {})), &almost, None);
         assert!(s.latched().is_none());
     }
 
