@@ -627,3 +627,92 @@ fn shutdown_damping_runs_on_time_not_on_ticks() {
     // The second was spent stopped: a few frames at most, not another 500 ticks of damping.
     assert!(after < 100, "{after} damping frames after resuming");
 }
+
+#[test]
+fn a_flood_from_the_robots_address_is_read_32_datagrams_a_drain_and_counted() {
+    use himha::robot::udp::{MAX_DATAGRAMS_PER_DRAIN, RobotLink};
+    let robot = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut link =
+        RobotLink::open("127.0.0.1:0".parse().unwrap(), robot.local_addr().unwrap()).unwrap();
+    let to = link.local_addr().unwrap();
+    let mut frame = [0u8; LOWSTATE_LEN];
+    // 60: more than a drain reads, fewer than the socket's buffer holds.
+    for n in 0..60 {
+        standing_state(n).encode(&mut frame);
+        robot.send_to(&frame, to).unwrap();
+    }
+    // Loopback delivers at once; wait (bounded) until the socket has them.
+    let deadline = Instant::now() + Duration::from_secs(2);
+    while !himha::ipc::wake::wait_readable(&[link.fd()], Duration::from_millis(10)).unwrap()[0] {
+        assert!(Instant::now() < deadline, "nothing arrived");
+    }
+    std::thread::sleep(Duration::from_millis(20));
+    assert!(link.poll());
+    let s = *link.stats();
+    assert_eq!(s.datagrams, MAX_DATAGRAMS_PER_DRAIN, "{s:?}");
+    assert_eq!(s.floods, 1, "{s:?}");
+    // The rest waits for the next drain; the newest state wins in the end.
+    assert!(link.poll());
+    assert_eq!(link.stats().datagrams, 60);
+    assert_eq!(link.stats().floods, 1);
+    assert_eq!(link.latest().unwrap().tick, 59);
+}
+
+#[test]
+fn in_mujoco_a_uav_requesting_after_stand_leaves_the_trunk_where_it_stood() {
+    use himha::config::PlantConfig;
+    use himha::plant::{GroundTruth, MujocoPlant, PlantHandle, PlantOptions, Scene};
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let instance = unique_instance("safety-mj");
+    let cfg = PlantConfig::default();
+    let model = root().join("assets/aliengo/aliengo.xml");
+    let mj = MujocoPlant::new(&cfg, &model, "flat".parse::<Scene>().unwrap()).unwrap();
+    let plant = PlantHandle::spawn_plant(
+        mj,
+        &cfg,
+        "127.0.0.1:0".parse().unwrap(),
+        PlantOptions {
+            truth_instance: Some(instance.clone()),
+        },
+    )
+    .unwrap();
+    let config = format!(
+        "[policy]\nmodel = {:?}\n[safety]\nsilence_timeout_ms = 400\n[link]\nenabled = false\n",
+        root().join("policies/himha_test.onnx")
+    );
+    let run = Running::spawn(&config, plant.addr(), instance, &[]);
+    let truth = || -> GroundTruth { plant.status().truth.expect("MuJoCo's ground truth") };
+    run.wait_until(
+        "the service to talk to the plant",
+        Duration::from_secs(20),
+        || run.status().is_some_and(|v| v["robot_ok"] == true),
+        String::new,
+    );
+    run.stand();
+    std::thread::sleep(Duration::from_millis(500));
+    let before = truth();
+    let uav = Uav::new(&run.instance, "fake_uav_mj");
+    let t0 = Instant::now();
+    let mut moved = 0.0f64;
+    let mut refused = 0;
+    while t0.elapsed() < Duration::from_secs(5) {
+        let r = uav.dock_on();
+        assert!(r.accepted == 0 && r.mode == 1, "{}", r.text());
+        refused += 1;
+        let t = truth();
+        let d = ((t.pos_m[0] - before.pos_m[0]).powi(2) + (t.pos_m[1] - before.pos_m[1]).powi(2))
+            .sqrt();
+        moved = moved.max(d);
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let after = truth();
+    let v = run.must_status();
+    assert_eq!(v["mode"], "StandUp", "{v}");
+    assert!(refused >= 20, "{refused} requests");
+    // Trotting in place drifts about 5 cm in 5 s; the still stand does not move.
+    assert!(
+        moved < 0.01,
+        "the trunk moved {moved:.3} m: {before:?} -> {after:?}"
+    );
+    assert!((after.height_m - before.height_m).abs() < 0.01, "{after:?}");
+}

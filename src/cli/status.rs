@@ -70,6 +70,11 @@ pub fn status_line(s: &LocoState) -> String {
     let trip = TripCause::from_u8(s.trip_cause)
         .map(|c| format!("  TRIP {} (latched)", c.name()))
         .unwrap_or_default();
+    let held = if s.uav_held != 0 {
+        "  UAV held off"
+    } else {
+        ""
+    };
     let lease = if s.docking != 0 {
         if s.lease_valid != 0 {
             " lease ok"
@@ -80,7 +85,7 @@ pub fn status_line(s: &LocoState) -> String {
         ""
     };
     format!(
-        "mode {:<10} D={}{lease} robot {} cmd [{:+.2} {:+.2} {:+.2}] est_vel [{:+.2} {:+.2} {:+.2}] m/s  rpy [{:+.3} {:+.3}] rad  steps {}  late {}{trip}",
+        "mode {:<10} D={}{lease} robot {} cmd [{:+.2} {:+.2} {:+.2}] est_vel [{:+.2} {:+.2} {:+.2}] m/s  rpy [{:+.3} {:+.3}] rad  steps {}  late {}{trip}{held}",
         mode_name(s.mode),
         s.docking,
         if s.robot_ok != 0 { "ok" } else { "SILENT" },
