@@ -1195,6 +1195,17 @@ mod tests {
     }
 
     #[test]
+    fn the_stall_timeout_defaults_to_the_silence_timeout_and_is_range_checked() {
+        let c = parse("[safety]\nsilence_timeout_ms = 300\n").unwrap();
+        assert_eq!(c.safety.stall_timeout_ms(), 300.0);
+        let c = parse("[safety]\nstall_timeout_ms = 40\n").unwrap();
+        assert_eq!(c.safety.stall_timeout_ms(), 40.0);
+        // Below two periods (4 ms at 500 Hz) every tick's jitter would trip it.
+        let e = parse("[safety]\nstall_timeout_ms = 3\n").unwrap_err();
+        assert!(e.contains("safety.stall_timeout_ms = 3"), "{e}");
+    }
+
+    #[test]
     fn a_bad_scene_is_named_with_its_key() {
         let e = parse("[plant.mujoco]\nscene = \"hills\"\n").unwrap_err();
         assert!(

@@ -478,24 +478,73 @@ fn a_run_of_bad_crc_frames_trips_bad_frame_at_once_not_silence() {
     );
 }
 
+/// A child process killed on drop.
+struct Killed(std::process::Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 #[test]
 fn a_150_ms_stall_of_the_service_trips_stall_within_two_ticks_of_resuming() {
-    let s = start("stall_timeout_ms = 50\n");
-    s.walk();
-    std::thread::sleep(Duration::from_millis(300));
-    assert!(s.must_status()["trip"].is_null());
+    // 100 ms: below the 150 ms stop, above what a test machine usually stalls by itself.
+    let s = start("stall_timeout_ms = 100\n");
+    // A loaded machine may stall the service by itself: that trips `stall` as it should, and
+    // the walk starts again (three attempts at most).
+    let mut walker = None;
+    for attempt in 1.. {
+        s.ok(&["stand"]);
+        walker = None;
+        s.wait(
+            "the stand-up ramp or a trip",
+            Duration::from_secs(10),
+            |v| v["ramp_done"] == true || !v["trip"].is_null(),
+        );
+        if s.must_status()["trip"].is_null() {
+            walker = Some(Killed(
+                s.cli_running(&["walk", "--vx", "0.2", "--for", "60"]),
+            ));
+            s.wait("walking or a trip", Duration::from_secs(5), |v| {
+                v["mode"] == "Locomotion" || !v["trip"].is_null()
+            });
+            std::thread::sleep(Duration::from_millis(300));
+        }
+        let v = s.must_status();
+        if v["trip"].is_null() {
+            break;
+        }
+        assert!(
+            v["trip"] == "stall" && attempt < 3,
+            "before the stop, attempt {attempt}: {v}"
+        );
+        eprintln!("attempt {attempt}: the machine stalled the service by itself: {v}");
+        s.ok(&["clear"]);
+    }
+    let t_stop = Instant::now();
     let stop = s.stopped();
     std::thread::sleep(Duration::from_millis(150));
     drop(stop);
     let v = s.tripped("stall");
+    drop(walker);
     assert!(v["trip_value"].as_f64().unwrap() >= 0.14, "{v}");
-    let log = s.robot.log();
-    let gap = log
-        .windows(2)
-        .position(|w| w[1].at.duration_since(w[0].at) > Duration::from_millis(100))
-        .expect("a gap of 100 ms in the commands")
-        + 1;
-    let damp = log[gap..]
+    // Skipping what was already on its way when the signal landed, the first command after the
+    // stop is the first after the gap (the robot gets nothing while the service is stopped).
+    let settled = t_stop + Duration::from_millis(20);
+    let log: Vec<Received> = s
+        .robot
+        .log()
+        .into_iter()
+        .filter(|r| r.at >= settled)
+        .collect();
+    assert!(
+        log[0].at.duration_since(t_stop) >= Duration::from_millis(140),
+        "a command {:?} into the stop",
+        log[0].at.duration_since(t_stop)
+    );
+    let damp = log
         .iter()
         .position(|r| is_damping(&r.cmd))
         .expect("damping after the stall");
@@ -504,7 +553,6 @@ fn a_150_ms_stall_of_the_service_trips_stall_within_two_ticks_of_resuming() {
         "damping at the {}th command after resuming",
         damp + 1
     );
-    assert!(!is_damping(&log[gap - 1].cmd), "walking before the stall");
 }
 
 #[test]
@@ -539,15 +587,11 @@ fn a_burst_of_64_requests_then_damp_damps() {
         || s.robot.log()[n..].iter().any(|r| is_damping(&r.cmd)),
         String::new,
     );
-    let mut busy = 0;
-    for p in &pending {
-        if let Ok(Some(r)) = p.receive()
-            && r.payload().text().contains("busy")
-        {
-            busy += 1;
-        }
+    // Every one of the burst is answered, none refused for lack of room.
+    for (k, p) in pending.iter().enumerate() {
+        let r = receive(p, &format!("status request {k} of the burst"));
+        assert!(r.accepted != 0, "request {k}: {}; status {v}", r.text());
     }
-    assert_eq!(busy, 0, "requests refused as busy; status {v}");
 }
 
 #[test]

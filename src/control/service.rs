@@ -191,7 +191,8 @@ pub fn run_service(cfg: &Config, opts: ServiceOptions) -> Result<RunSummary, Ser
     let wake = Arc::new(Wake::new().map_err(ServiceError::Wake)?);
     let (req_tx, req_rx) = ring::channel::<(u64, Envelope)>(32);
     let (urgent_tx, urgent_rx) = ring::channel::<(u64, Envelope)>(8);
-    let (rep_tx, rep_rx) = ring::channel::<(u64, Reply)>(32);
+    // Room for the answers to a full request ring and a full urgent one in the same tick.
+    let (rep_tx, rep_rx) = ring::channel::<(u64, Reply)>(64);
     let (timing_tx, timing_rx) = ring::channel::<TickTiming>(1024);
     let ipc_stop = Arc::new(AtomicBool::new(false));
 
