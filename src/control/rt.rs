@@ -107,8 +107,8 @@ pub struct LoopState {
     pub unanswered_since_ns: Option<u64>,
     pub last_state_utc_ns: u64,
     pub snapshot: LocoState,
-    /// Monotonic time a stop was asked for, ns.
-    pub stopping_since_ns: Option<u64>,
+    /// Monotonic time a stop was asked for (ns), and the tick count then.
+    pub stopping_since: Option<(u64, u64)>,
     /// Monotonic time and kind of the newest state frame refused for its content.
     pub last_bad_frame: Option<(u64, Implausible)>,
     /// How late the current tick woke after its deadline, ns (set by `run`).
@@ -131,7 +131,7 @@ impl LoopState {
             unanswered_since_ns: None,
             last_state_utc_ns: 0,
             snapshot: LocoState::default(),
-            stopping_since_ns: None,
+            stopping_since: None,
             last_bad_frame: None,
             late_ns: 0,
             implausible_seen: 0,
@@ -163,15 +163,15 @@ impl<E: PolicyEngine> RtLoop<E> {
             let stop_asked = self.stop.load(Ordering::Relaxed)
                 || signals::received()
                 || self.max_ticks.is_some_and(|m| st.counters.ticks >= m);
-            if stop_asked && st.stopping_since_ns.is_none() {
-                st.stopping_since_ns = Some(now);
+            if stop_asked && st.stopping_since.is_none() {
+                st.stopping_since = Some((now, st.counters.ticks));
                 self.controller.shutdown();
             }
-            // Time, not ticks: skipped periods do not stretch it.
-            if st
-                .stopping_since_ns
-                .is_some_and(|t| now >= t + self.shutdown_damping_ns)
-            {
+            // Time, not ticks: skipped periods do not stretch it. But a damping frame has gone
+            // out, even when the loop stalled right after the stop was asked for.
+            if st.stopping_since.is_some_and(|(t, tick)| {
+                now >= t + self.shutdown_damping_ns && st.counters.ticks > tick
+            }) {
                 break;
             }
             st.late_ns = late_by;
