@@ -478,16 +478,6 @@ fn a_run_of_bad_crc_frames_trips_bad_frame_at_once_not_silence() {
     );
 }
 
-/// A child process killed on drop.
-struct Killed(std::process::Child);
-
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 #[test]
 fn a_150_ms_stall_of_the_service_trips_stall_within_two_ticks_of_resuming() {
     // 100 ms: below the 150 ms stop, above what a test machine usually stalls by itself.
@@ -504,9 +494,7 @@ fn a_150_ms_stall_of_the_service_trips_stall_within_two_ticks_of_resuming() {
             |v| v["ramp_done"] == true || !v["trip"].is_null(),
         );
         if s.must_status()["trip"].is_null() {
-            walker = Some(Killed(
-                s.cli_running(&["walk", "--vx", "0.2", "--for", "60"]),
-            ));
+            walker = Some(s.cli_running(&["walk", "--vx", "0.2", "--for", "60"]));
             s.wait("walking or a trip", Duration::from_secs(5), |v| {
                 v["mode"] == "Locomotion" || !v["trip"].is_null()
             });
@@ -658,15 +646,8 @@ fn shutdown_damping_runs_on_time_not_on_ticks() {
     let n = s.robot.commands();
     std::thread::sleep(Duration::from_millis(1200));
     drop(stop);
-    let mut child = child;
-    let deadline = Instant::now() + Duration::from_secs(5);
-    while child.try_wait().unwrap().is_none() {
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            panic!("the service did not exit after SIGTERM");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    // Bounded: past 5 s it is killed and the test fails with what it printed.
+    child.finish(Duration::from_secs(5));
     let after = s.robot.commands() - n;
     // The second was spent stopped: a few frames at most, not another 500 ticks of damping.
     assert!(after < 100, "{after} damping frames after resuming");

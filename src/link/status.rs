@@ -48,6 +48,12 @@ pub struct DockingStatus {
     /// Why docking requests are refused now, for the UAV to read (null: they are not).
     #[serde(default)]
     pub refusal: Option<String>,
+    /// Of those rejected, rmw_zenoh style: requests without a valid attachment, and those with
+    /// the labelled attachment of rmw_zenoh before Jazzy 0.2.4 / Humble 0.1.2.
+    #[serde(default)]
+    pub requests_bad_attachment: u64,
+    #[serde(default)]
+    pub requests_old_attachment: u64,
 }
 
 /// How the status travels.
@@ -118,6 +124,8 @@ mod tests {
             requests_rejected: 0,
             held_by_operator: false,
             refusal: None,
+            requests_bad_attachment: 0,
+            requests_old_attachment: 0,
         };
         for f in [StatusFormat::Json, StatusFormat::RosString] {
             let b = s.encode(f, Vec::new());
