@@ -15,7 +15,7 @@ use common::{SERVICE_TEST_BOUND, ServiceThread, bound, doing, test_name, within}
 use himha::config::Config;
 use himha::control::rt::{LoopState, RtLoop, monotonic_ns};
 use himha::control::service::{ServiceOptions, run_service};
-use himha::control::{Controller, Mode, Request};
+use himha::control::{Controller, Envelope, Mode, Request};
 use himha::ipc::ring;
 use himha::ipc::service as ipcsvc;
 use himha::ipc::types::{LocoState, StateArrival};
@@ -77,7 +77,7 @@ struct Side {
     rt: RtLoop<OnnxPolicy>,
     st: LoopState,
     robot: UdpSocket,
-    requests: ring::Producer<(u64, Request)>,
+    requests: ring::Producer<(u64, Envelope)>,
     arrivals: ring::Consumer<StateArrival>,
     snapshots: ring::Consumer<LocoState>,
     commands: Vec<[u8; LOWCMD_LEN]>,
@@ -106,11 +106,12 @@ impl Side {
             arrivals: arr_tx,
             wake: Arc::new(Wake::new().unwrap()),
             requests: req_rx,
+            urgent: ring::channel(1).1,
             replies: rep_tx,
             timings: timing_tx,
             stop: Arc::new(AtomicBool::new(false)),
             max_ticks: None,
-            shutdown_damping_ticks: 0,
+            shutdown_damping_ns: 0,
         };
         Side {
             rt,
@@ -148,6 +149,9 @@ fn reading_the_answer_between_ticks_changes_no_command() {
     };
     cfg.safety.silence_timeout_ms = 1000.0;
     cfg.modes.stand_duration_s = 0.2;
+    // The velocity hold runs on the clock, and the two loops tick at different moments: a
+    // hold longer than the test keeps the command the same in both.
+    cfg.command.timeout_s = 30.0;
     // `early` waits for each answer and hands it over at once; `at_tick` leaves it in the
     // socket until its next tick, as the loop did before.
     let mut early = Side::new(&cfg);
@@ -156,7 +160,9 @@ fn reading_the_answer_between_ticks_changes_no_command() {
     for k in 0..600u64 {
         if k == 20 {
             for s in [&mut early, &mut at_tick] {
-                s.requests.push((1, Request::Stand)).unwrap();
+                s.requests
+                    .push((1, Envelope::operator(Request::Stand, monotonic_ns())))
+                    .unwrap();
             }
         }
         if k == 200 {
@@ -167,7 +173,9 @@ fn reading_the_answer_between_ticks_changes_no_command() {
                 hold_s: 30.0,
             };
             for s in [&mut early, &mut at_tick] {
-                s.requests.push((2, walk)).unwrap();
+                s.requests
+                    .push((2, Envelope::operator(walk, monotonic_ns())))
+                    .unwrap();
             }
         }
         // A tick hands over a state it read itself; none is left at this point.

@@ -17,7 +17,7 @@ pub fn mode_name(m: u8) -> &'static str {
 
 pub fn state_json(s: &LocoState) -> serde_json::Value {
     let trip = TripCause::from_u8(s.trip_cause).map(|c| c.name());
-    json!({
+    let mut v = json!({
         "tick": s.tick,
         "time_s": s.time_ns as f64 * 1e-9,
         "mode": mode_name(s.mode),
@@ -50,13 +50,31 @@ pub fn state_json(s: &LocoState) -> serde_json::Value {
         "link": {"datagrams": s.datagrams, "accepted": s.accepted, "wrong_length": s.wrong_length,
                  "wrong_level": s.wrong_level, "bad_crc": s.bad_crc, "old_firmware": s.old_firmware,
                  "non_finite": s.non_finite, "bad_quaternion": s.bad_quaternion, "sent": s.sent, "send_errors": s.send_errors},
-    })
+    });
+    // A second object: one `json!` of everything exceeds the macro's recursion limit.
+    let authority = json!({
+        "uav_held": s.uav_held != 0,
+        "requests": {"uav_refused_held": s.uav_refused, "stale": s.requests_stale, "delayed": s.requests_delayed},
+        "stale_obs": s.stale_obs,
+    });
+    if let (Some(v), serde_json::Value::Object(more)) = (v.as_object_mut(), authority) {
+        v.extend(more);
+    }
+    v["link"]["bad_velocity"] = json!(s.bad_velocity);
+    v["link"]["bad_frame_run"] = json!(s.bad_frame_run);
+    v["link"]["floods"] = json!(s.floods);
+    v
 }
 
 pub fn status_line(s: &LocoState) -> String {
     let trip = TripCause::from_u8(s.trip_cause)
         .map(|c| format!("  TRIP {} (latched)", c.name()))
         .unwrap_or_default();
+    let held = if s.uav_held != 0 {
+        "  UAV held off"
+    } else {
+        ""
+    };
     let lease = if s.docking != 0 {
         if s.lease_valid != 0 {
             " lease ok"
@@ -67,7 +85,7 @@ pub fn status_line(s: &LocoState) -> String {
         ""
     };
     format!(
-        "mode {:<10} D={}{lease} robot {} cmd [{:+.2} {:+.2} {:+.2}] est_vel [{:+.2} {:+.2} {:+.2}] m/s  rpy [{:+.3} {:+.3}] rad  steps {}  late {}{trip}",
+        "mode {:<10} D={}{lease} robot {} cmd [{:+.2} {:+.2} {:+.2}] est_vel [{:+.2} {:+.2} {:+.2}] m/s  rpy [{:+.3} {:+.3}] rad  steps {}  late {}{trip}{held}",
         mode_name(s.mode),
         s.docking,
         if s.robot_ok != 0 { "ok" } else { "SILENT" },

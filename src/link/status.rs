@@ -41,6 +41,13 @@ pub struct DockingStatus {
     /// queue full) or the service refused.
     pub requests_received: u64,
     pub requests_rejected: u64,
+    /// The operator holds the robot (after `stand`, `sit`, `damp`, a trip or `clear`): docking
+    /// requests are refused until the operator's next `walk` or `dock on`.
+    #[serde(default)]
+    pub held_by_operator: bool,
+    /// Why docking requests are refused now, for the UAV to read (null: they are not).
+    #[serde(default)]
+    pub refusal: Option<String>,
     /// Of those rejected, rmw_zenoh style: requests without a valid attachment, and those with
     /// the labelled attachment of rmw_zenoh before Jazzy 0.2.4 / Humble 0.1.2.
     #[serde(default)]
@@ -115,6 +122,8 @@ mod tests {
             est_vel_mps: [0.1, 0.0, 0.0],
             requests_received: 3,
             requests_rejected: 0,
+            held_by_operator: false,
+            refusal: None,
             requests_bad_attachment: 0,
             requests_old_attachment: 0,
         };
