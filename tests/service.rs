@@ -890,7 +890,8 @@ fn himha_sim_fails_when_a_demo_step_is_refused() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert_eq!(out.status.code(), Some(3), "{text}");
     assert!(
-        text.contains("himha sim FAILED: demo script") && text.contains("refused"),
+        text.contains("himha sim FAILED: demo script")
+            && (text.contains("refused") || text.contains("cut short")),
         "{text}"
     );
 }

@@ -249,7 +249,15 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
         let until = Instant::now() + Duration::from_secs_f64(limit_s);
         loop {
             let s = ipcsvc::latest_state(instance, Duration::from_millis(500))?;
-            if s.ramp_done != 0 && s.mode == Mode::StandUp as u8 {
+            // (A state from just before the request may still show the mode before it.)
+            let mode = Mode::from_u8(s.mode);
+            if matches!(mode, Some(Mode::Damping) | Some(Mode::SitDown)) {
+                anyhow::bail!(
+                    "the stand-up was cut short: mode {mode:?}, trip {:?}",
+                    himha::control::TripCause::from_u8(s.trip_cause)
+                );
+            }
+            if s.ramp_done != 0 && mode == Some(Mode::StandUp) {
                 return Ok(());
             }
             anyhow::ensure!(
