@@ -84,6 +84,9 @@ enum Cmd {
         /// Write here instead of stdout.
         #[arg(long, value_name = "FILE")]
         out: Option<PathBuf>,
+        /// Add the quadrotor (PX4 Iris) standing on the ground here: X,Y or X,Y,YAW_DEG.
+        #[arg(long, value_name = "X,Y[,YAW]", allow_hyphen_values = true)]
+        uav: Option<String>,
     },
     /// Wire frame tools.
     Wire {
@@ -236,9 +239,12 @@ fn real_main() -> Result<i32> {
             },
             instance,
         ),
-        Cmd::Scene { name, config, out } => {
-            cli::plant::scene_xml(&name, config.as_deref(), out.as_deref())
-        }
+        Cmd::Scene {
+            name,
+            config,
+            out,
+            uav,
+        } => cli::plant::scene_xml(&name, config.as_deref(), out.as_deref(), uav.as_deref()),
         Cmd::Wire {
             cmd: WireCmd::Decode { file },
         } => cli::wire::decode(&file),

@@ -46,7 +46,13 @@ pub fn plant(
 }
 
 /// `himha scene NAME`: the composed MJCF, so tools (the renderer, a trainer) load the very scene.
-pub fn scene_xml(name: &str, config: Option<&Path>, out: Option<&Path>) -> Result<i32> {
+/// With `uav` (`X,Y[,YAW_DEG]`), the quadrotor stands there (`himha::plant::uav`).
+pub fn scene_xml(
+    name: &str,
+    config: Option<&Path>,
+    out: Option<&Path>,
+    uav: Option<&str>,
+) -> Result<i32> {
     let scene: Scene = name.parse()?;
     let model = match config {
         Some(c) => {
@@ -56,9 +62,14 @@ pub fn scene_xml(name: &str, config: Option<&Path>, out: Option<&Path>) -> Resul
         None => crate::cli::find_config(Path::new("assets/aliengo/aliengo.xml")),
     };
     let text = std::fs::read_to_string(&model).with_context(|| format!("{}", model.display()))?;
-    let xml = scene
+    let mut xml = scene
         .compose(&text)
         .map_err(|e| anyhow::anyhow!("{}: {e}", model.display()))?;
+    if let Some(spec) = uav {
+        let start = himha::plant::uav::UavStart::parse(spec, &scene).map_err(anyhow::Error::msg)?;
+        xml = himha::plant::uav::add_to_xml(&xml, &start)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", model.display()))?;
+    }
     match out {
         Some(p) => std::fs::write(p, xml).with_context(|| format!("{}", p.display()))?,
         None => print!("{xml}"),

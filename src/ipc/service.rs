@@ -464,6 +464,32 @@ pub fn latest_state(instance: &str, timeout: Duration) -> Result<LocoState, IpcE
     }
 }
 
+/// The iceoryx2 instance of the simulated UAV's own sensors and rotors: apart from the
+/// robot's, so a UAV client that opens it cannot reach the robot's services.
+pub fn uav_instance(instance: &str) -> String {
+    format!("{instance}-uav")
+}
+
+/// A never-waiting publisher of `T` on `himha/<instance>/<what>` (the UAV's channels and the
+/// UAV's ground truth).
+pub fn uav_publisher<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    instance: &str,
+    what: &'static str,
+) -> Result<Publisher<ipc::Service, T, ()>, IpcError> {
+    latest_publisher(node, &service_name(instance, what)?, [what, what])
+}
+
+/// A subscriber to `himha/<instance>/<what>`; `Ok(None)` while nobody publishes it.
+pub fn uav_subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    instance: &str,
+    what: &'static str,
+    buffer: usize,
+) -> Result<Option<Subscriber<ipc::Service, T, ()>>, IpcError> {
+    latest_subscriber(node, &service_name(instance, what)?, buffer, [what, what])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -277,3 +277,83 @@ pub struct PlantTruth {
     /// Falls so far (the trunk's up axis more than 1 rad from vertical).
     pub falls: u32,
 }
+
+/// The simulated UAV's state estimate (pose and velocity as a VIO would give them, with
+/// noise and drift), from the plant on `himha/<instance>-uav/odometry`.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("himha::UavOdometry_v1")]
+pub struct UavOdometry {
+    pub seq: u64,
+    /// When the estimate holds, ns since the Unix epoch.
+    pub utc_ns: u64,
+    /// Position in the estimator's world frame (z up; it drifts from the true one), m.
+    pub pos_m: [f64; 3],
+    pub quat_wxyz: [f64; 4],
+    pub vel_world_mps: [f64; 3],
+    /// Body rates (the flight controller's gyroscope), rad/s.
+    pub ang_vel_body_radps: [f64; 3],
+}
+
+/// What a detection saw.
+pub mod detection {
+    /// The landing plate's AprilTag, from the downward camera.
+    pub const MARKER: u32 = 1;
+    /// The robot, coarse (the far-range detector of the acquisition phase).
+    pub const ROBOT: u32 = 2;
+}
+
+/// One detection by the simulated UAV's camera, on `himha/<instance>-uav/detection`,
+/// published when it is ready (after the processing latency); frames without a detection
+/// (out of view, dropped) publish nothing.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("himha::UavDetection_v1")]
+pub struct UavDetection {
+    pub seq: u64,
+    /// When the image was taken, ns since the Unix epoch.
+    pub capture_utc_ns: u64,
+    /// [`detection::MARKER`] or [`detection::ROBOT`].
+    pub kind: u32,
+    pub _pad: u32,
+    /// The target's centre relative to the UAV, in the UAV's body frame (x forward, y left,
+    /// z up), m.
+    pub rel_pos_body_m: [f64; 3],
+    /// The target's yaw minus the UAV's, rad (markers only).
+    pub rel_yaw_rad: f64,
+}
+
+/// The four rotor commands of the simulated UAV (speed fractions 0..1, PX4 motor order), to
+/// the plant on `himha/<instance>-uav/motors`.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("himha::UavMotors_v1")]
+pub struct UavMotors {
+    pub seq: u64,
+    pub utc_ns: u64,
+    pub command: [f32; 4],
+}
+
+/// The plant's ground truth of the UAV and the plate, on `himha/<instance>/uav_truth` (the
+/// robot side's instance: the UAV client never sees it).
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("himha::UavTruthMsg_v1")]
+pub struct UavTruthMsg {
+    pub seq: u64,
+    pub utc_ns: u64,
+    pub sim_time_ns: u64,
+    pub pos_m: [f64; 3],
+    pub quat_wxyz: [f32; 4],
+    pub vel_world_mps: [f32; 3],
+    pub ang_vel_body_radps: [f32; 3],
+    pub rotor_speed_radps: [f32; 4],
+    pub command: [f32; 4],
+    /// Per foot (FR, RL, FL, RR) and the frame: 0 nothing, 1 plate, 2 ground, 3 robot.
+    pub feet: [u8; 4],
+    pub frame: u8,
+    pub _pad: [u8; 3],
+    pub plate_pos_m: [f64; 3],
+    pub plate_quat_wxyz: [f32; 4],
+    pub plate_vel_mps: [f32; 3],
+}

@@ -10,6 +10,9 @@ pub mod mujoco;
 pub mod scene;
 pub mod server;
 pub mod truth;
+pub mod uav;
+pub mod uav_judge;
+pub mod uav_sensors;
 
 pub use model::StandPlant;
 pub use mujoco::{MujocoError, MujocoPlant};
@@ -46,6 +49,14 @@ pub trait Plant: Send {
     /// Holds a joint as if by hand (plants without a stand refuse).
     fn hold_joint(&mut self, _i: usize, _q_rad: Option<f64>) -> Result<(), &'static str> {
         Err("this plant cannot hold a joint by hand")
+    }
+    /// The rotor commands (speed fractions) of the UAV sharing the world; false without one.
+    fn set_uav_command(&mut self, _cmd: [f64; 4]) -> bool {
+        false
+    }
+    /// The ground truth of the UAV and the plate, where the plant has a UAV.
+    fn uav_truth(&self) -> Option<uav::UavTruth> {
+        None
     }
     /// A name for logs and summaries.
     fn describe(&self) -> String;

@@ -14,6 +14,7 @@ use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase};
 
 use crate::config::PlantConfig;
 use crate::plant::model::Rng;
+use crate::plant::uav::{self, Rotors, Touch, UavStart, UavTruth};
 use crate::plant::{GroundTruth, Plant, Scene, motor_torque, rpy_of_quat};
 use crate::robot::wire::{Imu, LowCmd, LowState, MotorState, NUM_JOINTS};
 
@@ -51,8 +52,24 @@ struct SensorAt {
     touch: [usize; 4],
 }
 
+/// The UAV's place in the model and its rotors' state.
+struct UavInWorld {
+    body: usize,
+    /// First qpos / qvel of its free joint.
+    qpos: usize,
+    qvel: usize,
+    feet: [usize; 4],
+    frame: usize,
+    plate: usize,
+    rotors: Rotors,
+    command: [f64; 4],
+    /// Simulated time the command arrived (it lapses after `uav::COMMAND_TIMEOUT_S`).
+    command_at_s: f64,
+}
+
 pub struct MujocoPlant {
     data: MjData<Arc<MjModel>>,
+    uav: Option<UavInWorld>,
     scene: Scene,
     cmd: LowCmd,
     tau_nm: [f64; NUM_JOINTS],
@@ -71,6 +88,16 @@ impl MujocoPlant {
     /// Loads `model` (the MJCF file), adds the scene, sets the ground friction and lets the
     /// robot settle on the ground.
     pub fn new(cfg: &PlantConfig, model: &Path, scene: Scene) -> Result<MujocoPlant, MujocoError> {
+        MujocoPlant::with_uav(cfg, model, scene, None)
+    }
+
+    /// [`MujocoPlant::new`] with a quadrotor ([`uav`]) standing on the ground at `uav`.
+    pub fn with_uav(
+        cfg: &PlantConfig,
+        model: &Path,
+        scene: Scene,
+        uav_start: Option<UavStart>,
+    ) -> Result<MujocoPlant, MujocoError> {
         // SAFETY: a pure query of the linked library's version.
         let found = unsafe { mujoco_rs::mujoco_c::mj_version() };
         if found != MUJOCO_VERSION {
@@ -81,10 +108,14 @@ impl MujocoPlant {
             path: path.clone(),
             source,
         })?;
-        let xml = scene.compose(&text).map_err(|message| MujocoError::Model {
+        let bad_xml = |message: String| MujocoError::Model {
             path: path.clone(),
-            message: message.to_owned(),
-        })?;
+            message,
+        };
+        let mut xml = scene.compose(&text).map_err(|m| bad_xml(m.to_owned()))?;
+        if let Some(start) = &uav_start {
+            xml = uav::add_to_xml(&xml, start).map_err(bad_xml)?;
+        }
         let mut m = MjModel::from_xml_string(&xml).map_err(|e| MujocoError::Model {
             path: path.clone(),
             message: e.to_string(),
@@ -138,6 +169,37 @@ impl MujocoPlant {
         }
         let lying = id(&m, MjtObjBase::mjOBJ_KEY, "keyframe", "lying")?;
         id(&m, MjtObjBase::mjOBJ_BODY, "body", "trunk")?;
+        let uav_parts = match uav_start {
+            None => None,
+            Some(_) => {
+                let geom = |name: &str| id(&m, MjtObjBase::mjOBJ_GEOM, "geom", name);
+                let j = id(&m, MjtObjBase::mjOBJ_JOINT, "joint", uav::JOINT)?;
+                let (qpos, qvel) = (m.jnt_qposadr()[j] as usize, m.jnt_dofadr()[j] as usize);
+                // The robot's 19 qpos and 18 dofs come first, untouched.
+                if qpos != 7 + NUM_JOINTS || qvel != 6 + NUM_JOINTS {
+                    return Err(MujocoError::Model {
+                        path: path.clone(),
+                        message: format!("the UAV's free joint is at qpos {qpos}, expected 19"),
+                    });
+                }
+                Some(UavInWorld {
+                    body: id(&m, MjtObjBase::mjOBJ_BODY, "body", uav::BODY)?,
+                    qpos,
+                    qvel,
+                    feet: [
+                        geom(uav::FEET[0])?,
+                        geom(uav::FEET[1])?,
+                        geom(uav::FEET[2])?,
+                        geom(uav::FEET[3])?,
+                    ],
+                    frame: geom(uav::FRAME_GEOM)?,
+                    plate: geom("plate")?,
+                    rotors: Rotors::default(),
+                    command: [0.0; 4],
+                    command_at_s: f64::NEG_INFINITY,
+                })
+            }
+        };
         // The ground's friction is the one that counts in a foot contact (terrain priority 1).
         let ground = cfg.mujoco.ground_friction;
         let world_geoms: Vec<usize> = (0..m.geom_bodyid().len())
@@ -173,6 +235,7 @@ impl MujocoPlant {
         }
         let mut plant = MujocoPlant {
             data,
+            uav: uav_parts,
             scene,
             cmd,
             tau_nm: [0.0; NUM_JOINTS],
@@ -207,6 +270,34 @@ impl MujocoPlant {
         self.data.qvel()[6 + i]
     }
 
+    /// Spins the UAV's rotors for one step and applies their wrench.
+    fn step_uav(&mut self) {
+        let Some(u) = self.uav.as_mut() else {
+            return;
+        };
+        let now = self.data.ffi().time;
+        let cmd = if now - u.command_at_s <= uav::COMMAND_TIMEOUT_S {
+            u.command
+        } else {
+            [0.0; 4]
+        };
+        u.rotors.step(cmd, self.dt_s);
+        let qpos = self.data.qpos();
+        let qvel = self.data.qvel();
+        let q = uav::quat([
+            qpos[u.qpos + 3],
+            qpos[u.qpos + 4],
+            qpos[u.qpos + 5],
+            qpos[u.qpos + 6],
+        ]);
+        let v = [qvel[u.qvel], qvel[u.qvel + 1], qvel[u.qvel + 2]];
+        let w = uav::wrench(&u.rotors, &q, v);
+        let body = u.body;
+        let f = &mut self.data.xfrc_applied_mut()[body];
+        f[..3].copy_from_slice(&w.force_n);
+        f[3..].copy_from_slice(&w.torque_nm);
+    }
+
     fn sensor3(&self, at: usize) -> [f64; 3] {
         let s = self.data.sensordata();
         [s[at], s[at + 1], s[at + 2]]
@@ -228,6 +319,7 @@ impl Plant for MujocoPlant {
             );
         }
         self.data.ctrl_mut()[..NUM_JOINTS].copy_from_slice(&self.tau_nm);
+        self.step_uav();
         self.data.step();
     }
 
@@ -314,8 +406,78 @@ impl Plant for MujocoPlant {
         })
     }
 
+    fn set_uav_command(&mut self, cmd: [f64; 4]) -> bool {
+        let now = self.data.ffi().time;
+        match self.uav.as_mut() {
+            Some(u) => {
+                u.command = cmd.map(|c| {
+                    if c.is_finite() {
+                        c.clamp(0.0, 1.0)
+                    } else {
+                        0.0
+                    }
+                });
+                u.command_at_s = now;
+                true
+            }
+            None => false,
+        }
+    }
+
+    fn uav_truth(&self) -> Option<UavTruth> {
+        let u = self.uav.as_ref()?;
+        let qpos = self.data.qpos();
+        let qvel = self.data.qvel();
+        let p = &qpos[u.qpos..u.qpos + 7];
+        let v = &qvel[u.qvel..u.qvel + 6];
+        let mut feet = [Touch::Nothing; 4];
+        let mut frame = Touch::Nothing;
+        let bodies = self.model().geom_bodyid();
+        for c in self.data.contact() {
+            let [g1, g2] = [c.geom[0] as usize, c.geom[1] as usize];
+            let other = |g: usize| {
+                if g == u.plate {
+                    Touch::Plate
+                } else if bodies[g] == 0 {
+                    Touch::Ground
+                } else {
+                    Touch::Robot
+                }
+            };
+            for (mine, theirs) in [(g1, g2), (g2, g1)] {
+                if let Some(k) = u.feet.iter().position(|&f| f == mine) {
+                    feet[k] = other(theirs);
+                } else if mine == u.frame {
+                    frame = other(theirs);
+                }
+            }
+        }
+        // The plate's top centre and its velocity (trunk velocity plus ω × r).
+        let tq = uav::quat([qpos[3], qpos[4], qpos[5], qpos[6]]);
+        let r = tq * nalgebra::Vector3::new(0.0, 0.0, uav::PLATE_TOP_M);
+        let w_world = tq * nalgebra::Vector3::new(qvel[3], qvel[4], qvel[5]);
+        let plate_v = nalgebra::Vector3::new(qvel[0], qvel[1], qvel[2]) + w_world.cross(&r);
+        Some(UavTruth {
+            time_s: self.time_s(),
+            pos_m: [p[0], p[1], p[2]],
+            quat_wxyz: [p[3], p[4], p[5], p[6]],
+            vel_world_mps: [v[0], v[1], v[2]],
+            ang_vel_body_radps: [v[3], v[4], v[5]],
+            rotor_speed_radps: u.rotors.speed_radps,
+            command: u.command,
+            feet,
+            frame,
+            plate_pos_m: [qpos[0] + r.x, qpos[1] + r.y, qpos[2] + r.z],
+            plate_quat_wxyz: [qpos[3], qpos[4], qpos[5], qpos[6]],
+            plate_vel_mps: [plate_v.x, plate_v.y, plate_v.z],
+        })
+    }
+
     fn describe(&self) -> String {
-        format!("MuJoCo plant (scene {})", self.scene)
+        match self.uav {
+            Some(_) => format!("MuJoCo plant (scene {}, with a UAV)", self.scene),
+            None => format!("MuJoCo plant (scene {})", self.scene),
+        }
     }
 }
 
@@ -484,5 +646,132 @@ mod tests {
         let e = MujocoPlant::new(&cfg, &bad, Scene::Flat).err().unwrap();
         assert!(e.to_string().contains("imu_gyro"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+#[cfg(test)]
+mod uav_tests {
+    use super::*;
+
+    fn plant_with_uav(x_m: f64, y_m: f64) -> MujocoPlant {
+        let cfg = PlantConfig {
+            gyro_noise_std_radps: 0.0,
+            ..PlantConfig::default()
+        };
+        let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/aliengo/aliengo.xml");
+        let start = UavStart {
+            x_m,
+            y_m,
+            ground_z_m: 0.0,
+            yaw_rad: 0.3,
+        };
+        MujocoPlant::with_uav(&cfg, &model, Scene::Flat, Some(start)).unwrap()
+    }
+
+    /// Puts the UAV at `pos` at rest, level, rotors turning at `thrust_n` each.
+    fn place(p: &mut MujocoPlant, pos: [f64; 3], thrust_n: f64) {
+        let u = p.uav.as_mut().unwrap();
+        u.rotors = Rotors::at_thrust(thrust_n);
+        let (qa, va) = (u.qpos, u.qvel);
+        let qpos = p.data.qpos_mut();
+        qpos[qa..qa + 7].copy_from_slice(&[pos[0], pos[1], pos[2], 1.0, 0.0, 0.0, 0.0]);
+        p.data.qvel_mut()[va..va + 6].fill(0.0);
+    }
+
+    fn run(p: &mut MujocoPlant, cmd: [f64; 4], seconds: f64) {
+        for _ in 0..(seconds / p.dt_s()).round() as usize {
+            p.set_uav_command(cmd);
+            p.step();
+        }
+    }
+
+    #[test]
+    fn the_uav_stands_on_the_ground_beside_the_robot_which_keeps_its_indices() {
+        let mut p = plant_with_uav(-1.5, 1.0);
+        let t = p.uav_truth().unwrap();
+        assert_eq!(t.feet, [Touch::Ground; 4], "{t:?}");
+        assert!((t.pos_m[2] - uav::REST_HEIGHT_M).abs() < 2e-3, "{t:?}");
+        assert!((t.pos_m[0] + 1.5).abs() < 1e-3 && (t.pos_m[1] - 1.0).abs() < 1e-3);
+        // The robot still lies where it did, its joints where the plant reads them.
+        let r = p.truth().unwrap();
+        assert!((0.045..0.075).contains(&r.height_m), "{r:?}");
+        assert!(r.q_rad[2] < -2.5, "{:?}", r.q_rad);
+        // The plate is 6.2 cm above the trunk origin, level with it.
+        assert!((t.plate_pos_m[2] - r.pos_m[2] - uav::PLATE_TOP_M).abs() < 2e-3);
+        // Motors off: it stays put.
+        run(&mut p, [0.0; 4], 0.5);
+        let t2 = p.uav_truth().unwrap();
+        assert!((t2.pos_m[2] - t.pos_m[2]).abs() < 1e-3, "{t2:?}");
+    }
+
+    #[test]
+    fn hover_thrust_holds_the_uav_still_in_the_air() {
+        let mut p = plant_with_uav(-1.5, 1.0);
+        place(&mut p, [-1.5, 1.0, 1.0], uav::hover_thrust_n());
+        let hover = [uav::command_for_thrust(uav::hover_thrust_n()); 4];
+        run(&mut p, hover, 1.0);
+        let t = p.uav_truth().unwrap();
+        assert!((t.pos_m[2] - 1.0).abs() < 1e-3, "{t:?}");
+        assert!(t.vel_world_mps.iter().all(|v| v.abs() < 2e-3), "{t:?}");
+        assert!(t.ang_vel_body_radps.iter().all(|w| w.abs() < 1e-6), "{t:?}");
+        assert_eq!(t.feet, [Touch::Nothing; 4]);
+    }
+
+    #[test]
+    fn a_thrust_step_lifts_the_uav_as_the_motor_lag_says() {
+        let mut p = plant_with_uav(-1.5, 1.0);
+        place(&mut p, [-1.5, 1.0, 1.0], uav::hover_thrust_n());
+        let (w0, w1) = (
+            uav::command_for_thrust(uav::hover_thrust_n()) * uav::MAX_ROTOR_SPEED_RADPS,
+            0.85 * uav::MAX_ROTOR_SPEED_RADPS,
+        );
+        // The analytic vertical speed: ω(t) = w1 + (w0 − w1) e^(−t/τ_up), a = (4 k ω² − m g) / m.
+        let (mut v, dt) = (0.0, 1e-5);
+        let mut want = Vec::new();
+        for i in 1..=(0.2 / dt) as usize {
+            let t = i as f64 * dt;
+            let w = w1 + (w0 - w1) * (-t / uav::MOTOR_TAU_UP_S).exp();
+            v += (4.0 * uav::MOTOR_CONSTANT * w * w / uav::MASS_KG - uav::GRAVITY_MPS2) * dt;
+            if i % 1000 == 0 {
+                want.push(v);
+            }
+        }
+        for (k, v_want) in want.iter().enumerate() {
+            run(&mut p, [0.85; 4], 0.01);
+            let t = p.uav_truth().unwrap();
+            let v = t.vel_world_mps[2];
+            // 1 ms physics steps against the exact lag: a few per cent early on, drag later.
+            assert!(
+                (v - v_want).abs() < 0.03 * v_want.abs() + 2e-3,
+                "at {} ms: {v} m/s, lag model {v_want}",
+                (k + 1) * 10
+            );
+            if k == 0 {
+                // After 10 ms the rotors are at 1 − e^(−0.8) of the step.
+                let frac = (t.rotor_speed_radps[0] - w0) / (w1 - w0);
+                assert!((frac - (1.0 - (-0.8f64).exp())).abs() < 1e-6, "{frac}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_lapsed_command_stops_the_rotors_and_a_dropped_uav_lands_on_the_plate() {
+        let mut p = plant_with_uav(-1.5, 1.0);
+        let r = p.truth().unwrap();
+        // Above the lying robot's plate, rotors at hover, then no more commands.
+        place(
+            &mut p,
+            [r.pos_m[0], r.pos_m[1], r.pos_m[2] + 0.35],
+            uav::hover_thrust_n(),
+        );
+        for _ in 0..1500 {
+            p.step();
+        }
+        let t = p.uav_truth().unwrap();
+        assert!(t.rotor_speed_radps.iter().all(|w| *w < 1.0), "{t:?}");
+        assert_eq!(t.feet, [Touch::Plate; 4], "{t:?}");
+        let at = t.in_plate_frame(t.pos_m);
+        assert!((at[2] - uav::REST_HEIGHT_M).abs() < 3e-3, "{at:?}");
+        assert!(at[0].abs() < 0.01 && at[1].abs() < 0.01, "{at:?}");
     }
 }

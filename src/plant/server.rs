@@ -18,6 +18,9 @@ use crate::config::{FaultConfig, PlantConfig};
 use crate::ipc::service::{self as ipcsvc, TruthPublisher};
 use crate::ipc::types::PlantTruth;
 use crate::plant::model::{Rng, StandPlant, StandPlantAt};
+use crate::plant::uav::{Touch, UavTruth};
+use crate::plant::uav_judge::UavJudge;
+use crate::plant::uav_sensors::{SensorOut, SensorParams, UavSensors};
 use crate::plant::{GroundTruth, Plant, TruthStats};
 use crate::robot::wire::{
     LOWSTATE_LEN, LowCmd, LowState, MODE_SERVO, NUM_JOINTS, OLD_FIRMWARE_STATE_LEN, Remote,
@@ -70,8 +73,18 @@ struct Control {
     remote: Remote,
 }
 
+/// The simulated UAV's side of a plant that has one.
+#[derive(Debug, Clone)]
+pub struct UavOptions {
+    /// The iceoryx2 instance of its sensors and rotors (`ipc::service::uav_instance`).
+    pub instance: String,
+    pub sensors: SensorParams,
+    pub seed: u64,
+}
+
 struct Shared {
     stop: AtomicBool,
+    uav: Mutex<UavJudge>,
     control: Mutex<Control>,
     status: Mutex<PlantStatus>,
     stats: Mutex<TruthStats>,
@@ -102,17 +115,39 @@ impl PlantHandle {
         bind: SocketAddr,
         opts: PlantOptions,
     ) -> io::Result<PlantHandle> {
+        PlantHandle::spawn_plant_with_uav(plant, cfg, bind, opts, None)
+    }
+
+    /// [`PlantHandle::spawn_plant`] for a plant with a UAV: its sensors are published and its
+    /// rotor commands taken on `uav.instance`, its ground truth published beside the robot's
+    /// (`himha/<truth instance>/uav_truth`) and judged ([`PlantHandle::uav_judge`]).
+    pub fn spawn_plant_with_uav<P: Plant + 'static>(
+        plant: P,
+        cfg: &PlantConfig,
+        bind: SocketAddr,
+        opts: PlantOptions,
+        uav: Option<UavOptions>,
+    ) -> io::Result<PlantHandle> {
         let socket = UdpSocket::bind(bind)?;
         socket.set_read_timeout(Some(Duration::from_micros(500)))?;
         let addr = socket.local_addr()?;
         let shared = Arc::new(Shared {
             stop: AtomicBool::new(false),
+            uav: Mutex::new(UavJudge::default()),
             control: Mutex::new(Control::default()),
             status: Mutex::new(PlantStatus::default()),
             stats: Mutex::new(TruthStats::default()),
         });
         let describe = plant.describe();
         let mut runner = Runner::new(plant, cfg, socket, Arc::clone(&shared));
+        if let Some(u) = &uav {
+            runner.uav = Some(UavSide {
+                sensors: UavSensors::new(u.sensors, u.seed),
+                out: Vec::with_capacity(8),
+                seq: 0,
+                truth_seq: 0,
+            });
+        }
         let thread = std::thread::Builder::new()
             .name("himha-plant".into())
             .spawn(move || {
@@ -122,7 +157,12 @@ impl PlantHandle {
                         .map_err(|e| tracing::warn!("plant: no ground truth on IPC: {e}"))
                         .ok()
                 });
-                runner.run(truth.as_ref())
+                let uav_io = uav.as_ref().and_then(|u| {
+                    UavIo::new(&u.instance, opts.truth_instance.as_deref())
+                        .map_err(|e| tracing::warn!("plant: no UAV channels on IPC: {e}"))
+                        .ok()
+                });
+                runner.run(truth.as_ref(), uav_io)
             })?;
         Ok(PlantHandle {
             addr,
@@ -140,6 +180,11 @@ impl PlantHandle {
     /// Statistics of the ground truth so far (empty for a plant without one).
     pub fn truth_stats(&self) -> TruthStats {
         self.shared.stats.lock().unwrap().clone()
+    }
+
+    /// The judgement of the UAV's landing so far (empty without a UAV).
+    pub fn uav_judge(&self) -> UavJudge {
+        self.shared.uav.lock().unwrap().clone()
     }
 
     /// Where the plant listens (the "robot address").
@@ -205,7 +250,107 @@ impl TruthOut {
     }
 }
 
+/// The UAV's channels: sensors out and rotor commands in on the UAV's own instance, its
+/// ground truth out on the robot's.
+struct UavIo {
+    node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    instance: String,
+    odometry: iceoryx2::port::publisher::Publisher<
+        iceoryx2::prelude::ipc::Service,
+        crate::ipc::types::UavOdometry,
+        (),
+    >,
+    detection: iceoryx2::port::publisher::Publisher<
+        iceoryx2::prelude::ipc::Service,
+        crate::ipc::types::UavDetection,
+        (),
+    >,
+    /// Opened once the UAV client has created the service.
+    motors: Option<
+        iceoryx2::port::subscriber::Subscriber<
+            iceoryx2::prelude::ipc::Service,
+            crate::ipc::types::UavMotors,
+            (),
+        >,
+    >,
+    next_open: Instant,
+    truth: Option<(
+        iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+        iceoryx2::port::publisher::Publisher<
+            iceoryx2::prelude::ipc::Service,
+            crate::ipc::types::UavTruthMsg,
+            (),
+        >,
+    )>,
+}
+
+impl UavIo {
+    fn new(instance: &str, truth_instance: Option<&str>) -> Result<UavIo, ipcsvc::IpcError> {
+        let name = format!("himha_uav_plant_{}", std::process::id());
+        let node = ipcsvc::node(instance, &name)?;
+        let odometry = ipcsvc::uav_publisher(&node, instance, "odometry")?;
+        let detection = ipcsvc::uav_publisher(&node, instance, "detection")?;
+        let truth = match truth_instance {
+            Some(ti) => {
+                let n = ipcsvc::node(ti, &name)?;
+                let p = ipcsvc::uav_publisher(&n, ti, "uav_truth")?;
+                Some((n, p))
+            }
+            None => None,
+        };
+        Ok(UavIo {
+            node,
+            instance: instance.to_owned(),
+            odometry,
+            detection,
+            motors: None,
+            next_open: Instant::now(),
+            truth,
+        })
+    }
+
+    /// The newest rotor command, if one came.
+    fn take_motors(&mut self) -> Option<[f64; 4]> {
+        if self.motors.is_none() && Instant::now() >= self.next_open {
+            self.next_open = Instant::now() + Duration::from_millis(100);
+            self.motors = ipcsvc::uav_subscriber(&self.node, &self.instance, "motors", 4)
+                .ok()
+                .flatten();
+        }
+        let sub = self.motors.as_ref()?;
+        let mut newest = None;
+        while let Ok(Some(s)) = sub.receive() {
+            newest = Some(s.payload().command.map(f64::from));
+        }
+        newest
+    }
+}
+
+/// The UAV's sensors and their scratch space.
+struct UavSide {
+    sensors: UavSensors,
+    out: Vec<SensorOut>,
+    seq: u64,
+    truth_seq: u64,
+}
+
+fn utc_now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+fn touch_code(t: Touch) -> u8 {
+    match t {
+        Touch::Nothing => 0,
+        Touch::Plate => 1,
+        Touch::Ground => 2,
+        Touch::Robot => 3,
+    }
+}
+
 struct Runner<P: Plant> {
+    uav: Option<UavSide>,
     plant: P,
     socket: UdpSocket,
     shared: Arc<Shared>,
@@ -233,6 +378,7 @@ impl<P: Plant> Runner<P> {
     fn new(plant: P, cfg: &PlantConfig, socket: UdpSocket, shared: Arc<Shared>) -> Runner<P> {
         let now = Instant::now();
         Runner {
+            uav: None,
             plant,
             socket,
             shared,
@@ -256,7 +402,7 @@ impl<P: Plant> Runner<P> {
         }
     }
 
-    fn run(&mut self, truth: Option<&TruthOut>) {
+    fn run(&mut self, truth: Option<&TruthOut>, mut uav_io: Option<UavIo>) {
         self.dt_s = self.plant.dt_s();
         let mut buf = [0u8; 2048];
         let mut last_publish = Instant::now();
@@ -264,7 +410,10 @@ impl<P: Plant> Runner<P> {
             let received = self.socket.recv_from(&mut buf);
             let now = Instant::now();
             self.take_control();
-            self.advance_to(now, truth);
+            if let Some(cmd) = uav_io.as_mut().and_then(UavIo::take_motors) {
+                self.plant.set_uav_command(cmd);
+            }
+            self.advance_to(now, truth, uav_io.as_ref());
             if let Ok((n, from)) = received {
                 self.on_datagram(&buf[..n], from, now);
             }
@@ -295,7 +444,7 @@ impl<P: Plant> Runner<P> {
         self.remote = c.remote;
     }
 
-    fn advance_to(&mut self, now: Instant, truth: Option<&TruthOut>) {
+    fn advance_to(&mut self, now: Instant, truth: Option<&TruthOut>, uav_io: Option<&UavIo>) {
         let behind = now.duration_since(self.sim_until).as_secs_f64();
         if behind > MAX_CATCH_UP_S {
             self.sim_until = now - Duration::from_secs_f64(MAX_CATCH_UP_S);
@@ -315,6 +464,7 @@ impl<P: Plant> Runner<P> {
             self.plant.step();
             steps += 1;
             self.sim_until += dt;
+            self.step_uav(uav_io);
             if self.plant.time_s() >= self.next_truth_s {
                 self.next_truth_s = self.plant.time_s() + self.truth_period_s;
                 self.sample_truth(truth);
@@ -323,6 +473,57 @@ impl<P: Plant> Runner<P> {
         if steps > 0 {
             self.status.physics_steps += steps;
             self.status.physics_ns += started.elapsed().as_nanos() as u64;
+        }
+    }
+
+    /// The UAV's sensors after a physics step; its truth at the truth rate.
+    fn step_uav(&mut self, uav_io: Option<&UavIo>) {
+        let Some(side) = self.uav.as_mut() else {
+            return;
+        };
+        let Some(t) = self.plant.uav_truth() else {
+            return;
+        };
+        side.out.clear();
+        side.sensors.step(&t, &mut side.out);
+        let utc = utc_now_ns();
+        // Simulated time runs with the wall clock: a sample of sim time s was taken
+        // (now − s) before the wall clock's now.
+        let utc_at = |s: f64| utc.saturating_sub(((t.time_s - s).max(0.0) * 1e9) as u64);
+        if let Some(io) = uav_io {
+            for o in &side.out {
+                side.seq += 1;
+                match o {
+                    SensorOut::Odometry(m) => {
+                        let _ = io.odometry.send_copy(crate::ipc::types::UavOdometry {
+                            seq: side.seq,
+                            utc_ns: utc_at(m.time_s),
+                            pos_m: m.pos_m,
+                            quat_wxyz: m.quat_wxyz,
+                            vel_world_mps: m.vel_world_mps,
+                            ang_vel_body_radps: m.ang_vel_body_radps,
+                        });
+                    }
+                    SensorOut::Detection(d) => {
+                        let _ = io.detection.send_copy(crate::ipc::types::UavDetection {
+                            seq: side.seq,
+                            capture_utc_ns: utc_at(d.capture_s),
+                            kind: d.kind,
+                            _pad: 0,
+                            rel_pos_body_m: d.rel_pos_body_m,
+                            rel_yaw_rad: d.rel_yaw_rad,
+                        });
+                    }
+                }
+            }
+        }
+        // Judged every step: a touchdown lasts a few milliseconds.
+        // The same instants as the robot's truth (sampled right after this).
+        let truth_due = self.plant.time_s() >= self.next_truth_s;
+        self.shared.uav.lock().unwrap().add(&t);
+        if truth_due && let Some((_, publisher)) = uav_io.and_then(|io| io.truth.as_ref()) {
+            side.truth_seq += 1;
+            let _ = publisher.send_copy(uav_truth_msg(&t, side.truth_seq, utc));
         }
     }
 
@@ -467,5 +668,27 @@ impl<P: Plant> Runner<P> {
         self.status.time_s = self.plant.time_s();
         self.status.commands_in_flight = self.in_flight.len();
         *self.shared.status.lock().unwrap() = self.status.clone();
+    }
+}
+
+fn uav_truth_msg(t: &UavTruth, seq: u64, utc_ns: u64) -> crate::ipc::types::UavTruthMsg {
+    let f32s3 = |v: [f64; 3]| v.map(|x| x as f32);
+    let f32s4 = |v: [f64; 4]| v.map(|x| x as f32);
+    crate::ipc::types::UavTruthMsg {
+        seq,
+        utc_ns,
+        sim_time_ns: (t.time_s * 1e9) as u64,
+        pos_m: t.pos_m,
+        quat_wxyz: f32s4(t.quat_wxyz),
+        vel_world_mps: f32s3(t.vel_world_mps),
+        ang_vel_body_radps: f32s3(t.ang_vel_body_radps),
+        rotor_speed_radps: f32s4(t.rotor_speed_radps),
+        command: f32s4(t.command),
+        feet: t.feet.map(touch_code),
+        frame: touch_code(t.frame),
+        _pad: [0; 3],
+        plate_pos_m: t.plate_pos_m,
+        plate_quat_wxyz: f32s4(t.plate_quat_wxyz),
+        plate_vel_mps: f32s3(t.plate_vel_mps),
     }
 }
