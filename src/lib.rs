@@ -13,3 +13,4 @@ pub mod policy;
 pub mod record;
 pub mod replay;
 pub mod robot;
+pub mod uav;
