@@ -21,6 +21,8 @@ pub const TOUCHDOWN_SPEED_MAX_MPS: f64 = 0.5;
 /// How long the UAV must stay on the plate with its rotors idle.
 pub const STAY_S: f64 = 2.0;
 pub const CRASH_TILT_RAD: f64 = 1.0;
+/// Climbed this far, the UAV is in flight, m.
+pub const AIRBORNE_M: f64 = 0.2;
 /// Rotors slower than this are idle, rad/s.
 pub const IDLE_SPEED_RADPS: f64 = 50.0;
 
@@ -48,6 +50,10 @@ pub struct Touchdown {
 
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct UavJudge {
+    /// Touches count once the UAV has left the ground it starts on (every foot free, and
+    /// its centre of mass this far above where it stood).
+    pub airborne_s: Option<f64>,
+    start_z_m: Option<f64>,
     pub touchdown: Option<Touchdown>,
     /// When all four feet were first on the plate together.
     pub all_feet_on_plate_s: Option<f64>,
@@ -64,6 +70,14 @@ impl UavJudge {
     pub fn add(&mut self, t: &UavTruth) {
         self.last = Some(*t);
         if self.verdict() != Verdict::Pending {
+            return;
+        }
+        let start_z = *self.start_z_m.get_or_insert(t.pos_m[2]);
+        if self.airborne_s.is_none() {
+            let free = t.feet.iter().all(|f| *f == Touch::Nothing) && t.frame == Touch::Nothing;
+            if free && t.pos_m[2] > start_z + AIRBORNE_M {
+                self.airborne_s = Some(t.time_s);
+            }
             return;
         }
         if t.frame != Touch::Nothing {
@@ -145,6 +159,15 @@ impl UavJudge {
 mod tests {
     use super::*;
 
+    /// A judge that has seen the UAV take off from the ground.
+    fn flying() -> UavJudge {
+        let mut j = UavJudge::default();
+        j.add(&at(0.0, 0.112, 0.0, Touch::Ground, 0.0));
+        j.add(&at(0.5, 0.8, 0.0, Touch::Nothing, 800.0));
+        assert!(j.airborne_s.is_some());
+        j
+    }
+
     fn at(t_s: f64, z: f64, vz: f64, feet: Touch, rotors: f64) -> UavTruth {
         UavTruth {
             time_s: t_s,
@@ -162,8 +185,8 @@ mod tests {
 
     #[test]
     fn a_slow_touch_on_the_plate_then_two_idle_seconds_is_a_landing() {
-        let mut j = UavJudge::default();
-        j.add(&at(0.0, 0.8, -0.3, Touch::Nothing, 800.0));
+        let mut j = flying();
+        j.add(&at(0.6, 0.8, -0.3, Touch::Nothing, 800.0));
         j.add(&at(1.0, 0.612, -0.3, Touch::Plate, 800.0));
         let td = j.touchdown.unwrap();
         assert!((td.offset_m[0] - 0.03).abs() < 1e-9 && (td.offset_m[1] - 0.02).abs() < 1e-9);
@@ -177,13 +200,13 @@ mod tests {
 
     #[test]
     fn fast_elsewhere_or_sliding_off_is_no_landing() {
-        let mut fast = UavJudge::default();
+        let mut fast = flying();
         fast.add(&at(1.0, 0.612, -0.9, Touch::Plate, 800.0));
         assert_eq!(fast.verdict(), Verdict::Crashed);
-        let mut ground = UavJudge::default();
+        let mut ground = flying();
         ground.add(&at(1.0, 0.112, -0.2, Touch::Ground, 800.0));
         assert_eq!(ground.verdict(), Verdict::Missed);
-        let mut slid = UavJudge::default();
+        let mut slid = flying();
         slid.add(&at(1.0, 0.612, -0.2, Touch::Plate, 0.0));
         slid.add(&at(1.5, 0.612, 0.0, Touch::Nothing, 0.0));
         assert_eq!(slid.verdict(), Verdict::Missed);

@@ -6,9 +6,13 @@
 //! - [`law`]: the position laws (PI acquisition; PID, SMC, NFTSMC, NFTSMC-BF tracking);
 //! - [`attitude`]: force to attitude and thrust, the attitude law, the Iris mixer;
 //! - [`safety`]: the Safety Period's two windowed conditions;
-//! - [`phase`]: acquisition / tracking / landing, aborts and retries.
+//! - [`phase`]: acquisition / tracking / landing, aborts and retries;
+//! - [`target`]: the plate's position between marker fixes (himha's velocity, or none);
+//! - [`pilot`]: all of it together, fed by the client, no IO of its own.
 
 pub mod attitude;
 pub mod law;
 pub mod phase;
+pub mod pilot;
 pub mod safety;
+pub mod target;

@@ -7,6 +7,9 @@
 
 use serde::Serialize;
 
+/// Tracking starts once the horizontal error is within this share of d_s.
+pub const ENTER_FRACTION: f64 = 0.6;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Phase {
@@ -168,8 +171,12 @@ impl PhaseMachine {
         let marker_lost = i.marker_age_s.is_none_or(|a| a > p.marker_lost_s);
         let outside = i.horizontal_error_m.is_some_and(|e| e >= p.d_s_m);
         match self.phase {
-            Phase::Acquisition => (i.recent_detections >= p.acquire_detections && i.robot_ok)
-                .then(|| self.go(t, Phase::Tracking, None)),
+            // Tracking starts over the plate, well inside the barrier.
+            Phase::Acquisition => (i.recent_detections >= p.acquire_detections
+                && i.robot_ok
+                && i.horizontal_error_m
+                    .is_some_and(|e| e < ENTER_FRACTION * p.d_s_m))
+            .then(|| self.go(t, Phase::Tracking, None)),
             Phase::Tracking => {
                 if !i.robot_ok {
                     Some(self.abort(t, Abort::RobotTrip))
@@ -254,6 +261,12 @@ mod tests {
             ..seen(1.0)
         };
         assert_eq!(m.update(&few), None);
+        // Seen, but 0.4 m off (more than 0.6 d_s): not yet.
+        let off = PhaseInputs {
+            horizontal_error_m: Some(0.4),
+            ..seen(1.05)
+        };
+        assert_eq!(m.update(&off), None);
         assert_eq!(m.update(&seen(1.1)).unwrap().to, Phase::Tracking);
         assert_eq!(m.height_setpoint_m(1.2), 0.8);
         assert_eq!(m.update(&seen(3.0)), None);

@@ -149,6 +149,11 @@ impl SafetyPeriod {
         self.calm.reset();
     }
 
+    /// Restarts the tracking-error window only (a new tracking phase).
+    pub fn reset_tracking(&mut self) {
+        self.error_sq.reset();
+    }
+
     /// The tracking error at `t_ns`, m.
     pub fn push_error(&mut self, t_ns: u64, e: [f64; 3]) {
         self.error_sq

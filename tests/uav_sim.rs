@@ -1,0 +1,155 @@
+//! The UAV's pilot flying the quadrotor of the MuJoCo plant in simulated time, from the
+//! plant's simulated sensors only (no IPC, no wall clock): the closed loop of `himha uav fly`
+//! without its channels, so gains and phases can be checked quickly and deterministically.
+
+use std::path::Path;
+
+use himha::config::PlantConfig;
+use himha::ipc::types::detection;
+use himha::plant::uav::UavStart;
+use himha::plant::uav_judge::{UavJudge, Verdict};
+use himha::plant::uav_sensors::{SensorOut, SensorParams, UavSensors};
+use himha::plant::{MujocoPlant, Plant, Scene};
+use himha::uav::law::LawKind;
+use himha::uav::phase::Phase;
+use himha::uav::pilot::{Pilot, PilotParams, RobotMode, RobotStatus};
+
+const T0_NS: u64 = 1_000_000_000;
+
+struct Run {
+    verdict: Verdict,
+    judge: UavJudge,
+    phases: Vec<(f64, Phase)>,
+    seconds: f64,
+}
+
+/// Flies for at most `limit_s` of simulated time over the lying robot (a still plate).
+fn fly(law: LawKind, start: (f64, f64), seed: u64, limit_s: f64) -> Run {
+    let cfg = PlantConfig {
+        gyro_noise_std_radps: 0.0,
+        ..PlantConfig::default()
+    };
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/aliengo/aliengo.xml");
+    let st = UavStart {
+        x_m: start.0,
+        y_m: start.1,
+        ground_z_m: 0.0,
+        yaw_rad: 0.4,
+    };
+    let mut plant = MujocoPlant::with_uav(&cfg, &model, Scene::Flat, Some(st)).unwrap();
+    let mut sensors = UavSensors::new(SensorParams::default(), seed);
+    let mut pilot = Pilot::new(PilotParams::defaults(law));
+    let mut judge = UavJudge::default();
+    let mut out = Vec::new();
+    let dt = plant.dt_s();
+    let steps = (limit_s / dt) as usize;
+    let mut phases = Vec::new();
+    let mut last_phase = None;
+    let mut aborts = Vec::new();
+    let mut seconds = limit_s;
+    for k in 0..steps {
+        let t_s = k as f64 * dt;
+        let now = T0_NS + (t_s * 1e9) as u64;
+        let truth = plant.uav_truth().unwrap();
+        out.clear();
+        sensors.step(&truth, &mut out);
+        for o in &out {
+            match o {
+                SensorOut::Odometry(m) => pilot.on_odometry(
+                    now,
+                    m.pos_m,
+                    m.quat_wxyz,
+                    m.vel_world_mps,
+                    m.ang_vel_body_radps,
+                ),
+                SensorOut::Detection(d) => {
+                    let at = T0_NS + (d.capture_s * 1e9) as u64;
+                    if d.kind == detection::MARKER {
+                        pilot.on_marker(at, d.rel_pos_body_m, d.rel_yaw_rad);
+                    } else {
+                        pilot.on_robot_detection(at, d.rel_pos_body_m);
+                    }
+                }
+            }
+        }
+        // himha's side at 50 Hz: the trunk's Imu, its (zero) velocity, a docking status.
+        if k % 20 == 0 {
+            let r = plant.truth().unwrap();
+            pilot.on_robot_imu(now, r.quat_wxyz, r.ang_vel_body_radps);
+            pilot.on_robot_velocity(now, r.vel_body_mps);
+            pilot.on_status(RobotStatus {
+                received_ns: now,
+                service: true,
+                mode: RobotMode::Moving,
+                docking: true,
+            });
+        }
+        if k % 4 == 0 {
+            let o = pilot.tick(now);
+            if let Some(tr) = o.transition
+                && tr.abort.is_some()
+            {
+                aborts.push((t_s, tr.abort, o.error_m));
+            }
+            plant.set_uav_command(o.motors);
+            if last_phase != Some(o.phase) {
+                phases.push((t_s, o.phase));
+                last_phase = Some(o.phase);
+            }
+        }
+        plant.step();
+        judge.add(&plant.uav_truth().unwrap());
+        if judge.verdict() != Verdict::Pending {
+            seconds = t_s;
+            break;
+        }
+    }
+    if !aborts.is_empty() {
+        println!("aborts: {aborts:?}");
+    }
+    Run {
+        verdict: judge.verdict(),
+        judge,
+        phases,
+        seconds,
+    }
+}
+
+#[test]
+fn nftsmc_bf_lands_on_the_still_plate_from_the_side() {
+    let r = fly(LawKind::NftsmcBf, (-1.5, 1.0), 1, 40.0);
+    let td = r.judge.touchdown;
+    println!(
+        "{:?} after {:.1} s, phases {:?}, touchdown {td:?}",
+        r.verdict, r.seconds, r.phases
+    );
+    assert_eq!(r.verdict, Verdict::Landed, "{:?}", r.judge);
+    let td = td.unwrap();
+    assert!(
+        td.offset_m[0].abs() < 0.1 && td.offset_m[1].abs() < 0.1,
+        "{td:?}"
+    );
+    assert!(td.rel_vel_mps[2] > -0.45, "{td:?}");
+    let kinds: Vec<Phase> = r.phases.iter().map(|p| p.1).collect();
+    assert_eq!(
+        kinds,
+        [
+            Phase::Acquisition,
+            Phase::Tracking,
+            Phase::Landing,
+            Phase::Landed
+        ]
+    );
+}
+
+#[test]
+fn every_tracking_law_lands_on_the_still_plate() {
+    for law in [LawKind::Pid, LawKind::Smc, LawKind::Nftsmc] {
+        let r = fly(law, (1.2, -1.4), 2, 40.0);
+        println!(
+            "{law:?}: {:?} after {:.1} s, phases {:?}",
+            r.verdict, r.seconds, r.phases
+        );
+        assert_eq!(r.verdict, Verdict::Landed, "{law:?}: {:?}", r.judge);
+    }
+}
