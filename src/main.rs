@@ -46,13 +46,18 @@ enum Cmd {
         config: PathBuf,
         #[command(flatten)]
         over: Overrides,
-        #[arg(long, value_name = "S", default_value_t = 14.0)]
-        duration: f64,
-        /// `demo` stands, walks, docks and sits; `none` waits for CLI commands.
+        /// Default 14 s, 45 s with --uav.
+        #[arg(long, value_name = "S")]
+        duration: Option<f64>,
+        /// `demo` stands, walks, docks and sits; `none` waits for CLI commands. With --uav
+        /// the robot stands and walks, and the UAV docks.
         #[arg(long, value_enum, default_value_t = Script::Demo)]
         script: Script,
         #[command(flatten)]
         plant: cli::sim::PlantArgs,
+        /// A docking run: the UAV (cli/uav.rs).
+        #[command(flatten)]
+        uav: cli::uav::SimUavArgs,
         /// Write the run's summary as JSON to this file.
         #[arg(long, value_name = "FILE")]
         summary_json: Option<PathBuf>,
@@ -154,8 +159,9 @@ enum Cmd {
     Clear(InstanceArg),
     /// The UAV link alone (zenoh <-> the service's IPC).
     Link(himha::link::cli::LinkArgs),
-    /// A UAV-side bench tool: request docking, print what arrives, check the Safety Period.
-    Uav(himha::link::cli::UavArgs),
+    /// The UAV side: a bench tool (request docking, print what arrives, check the Safety
+    /// Period), or `himha uav fly`, the reference client that flies the simulated UAV.
+    Uav(UavCmd),
     /// Record the service's state to MCAP.
     Record(himha::record::cli::RecordArgs),
     /// PNG figures from an MCAP recording.
@@ -169,6 +175,21 @@ enum Cmd {
         #[command(flatten)]
         inst: InstanceArg,
     },
+}
+
+#[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
+struct UavCmd {
+    #[command(subcommand)]
+    fly: Option<UavSub>,
+    #[command(flatten)]
+    bench: himha::link::cli::UavArgs,
+}
+
+#[derive(Subcommand)]
+enum UavSub {
+    /// Fly the simulated UAV onto the robot's plate (src/cli/uav.rs).
+    Fly(cli::uav::FlyArgs),
 }
 
 #[derive(Subcommand)]
@@ -215,13 +236,15 @@ fn real_main() -> Result<i32> {
             duration,
             script,
             plant,
+            uav,
             summary_json,
         } => cli::sim::sim(
             &config,
             &over,
-            duration,
+            duration.unwrap_or(if uav.uav.is_some() { 45.0 } else { 14.0 }),
             script,
             &plant,
+            &uav,
             summary_json.as_deref(),
         ),
         Cmd::Plant {
@@ -284,7 +307,11 @@ fn real_main() -> Result<i32> {
         Cmd::Clear(i) => request(&i.instance, kind::CLEAR, [0.0; 4]),
         Cmd::Status { json, watch, inst } => cli::status::status(&inst.instance, json, watch),
         Cmd::Link(a) => himha::link::cli::link(a),
-        Cmd::Uav(a) => himha::link::cli::uav(a),
+        Cmd::Uav(UavCmd {
+            fly: Some(UavSub::Fly(a)),
+            ..
+        }) => cli::uav::fly(a),
+        Cmd::Uav(UavCmd { fly: None, bench }) => himha::link::cli::uav(bench),
         Cmd::Record(a) => himha::record::cli::record(a),
         Cmd::Plot(a) => himha::record::cli::plot(a),
     }

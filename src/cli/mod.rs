@@ -8,6 +8,7 @@ pub mod service;
 pub mod sim;
 pub mod status;
 pub mod summary;
+pub mod uav;
 pub mod wire;
 
 use std::net::SocketAddr;

@@ -63,18 +63,37 @@ pub fn sim(
     duration: f64,
     script: Script,
     plant_args: &PlantArgs,
+    uav_args: &crate::cli::uav::SimUavArgs,
     summary_json: Option<&Path>,
 ) -> Result<i32> {
     let mut cfg = load_config(config, over)?;
     plant_args.apply(&mut cfg)?;
     signals::install();
-    let plant = himha::plant::spawn_configured(
-        &cfg,
-        cfg.robot.address,
-        PlantOptions {
-            truth_instance: Some(cfg.ipc.instance.clone()),
-        },
-    )?;
+    let sim_start_utc_ns = himha::link::utc_now_ns();
+    let uav_start = match uav_args.uav {
+        Some(_) => {
+            anyhow::ensure!(
+                cfg.plant.physics == PlantPhysics::Mujoco && cfg.link.enabled,
+                "--uav needs the MuJoCo plant and the link"
+            );
+            if over.zenoh_listen.is_empty() {
+                cfg.link.listen = vec![crate::cli::uav::free_loopback_endpoint()?];
+            }
+            let scene: Scene = cfg.plant.mujoco.scene.parse()?;
+            Some(crate::cli::uav::start(uav_args, &scene)?)
+        }
+        None => None,
+    };
+    let plant = match uav_start {
+        Some(start) => crate::cli::uav::spawn_plant(&cfg, start, uav_args.seed)?,
+        None => himha::plant::spawn_configured(
+            &cfg,
+            cfg.robot.address,
+            PlantOptions {
+                truth_instance: Some(cfg.ipc.instance.clone()),
+            },
+        )?,
+    };
     cfg.robot.address = plant.addr();
     println!(
         "himha sim: {} on {}, policy {}",
@@ -86,7 +105,13 @@ pub fn sim(
     let driver = (script == Script::Demo).then(|| {
         let instance = cfg.ipc.instance.clone();
         let stand_s = cfg.modes.stand_duration_s as f64;
-        std::thread::spawn(move || demo_script(&instance, stand_s, duration))
+        let vx = uav_args.walk_vx;
+        match uav_start {
+            Some(_) => std::thread::spawn(move || {
+                crate::cli::uav::walk_script(&instance, stand_s, vx, duration - 0.5)
+            }),
+            None => std::thread::spawn(move || demo_script(&instance, stand_s, duration)),
+        }
     });
     let watch_stop = Arc::new(AtomicBool::new(false));
     let watcher = (cfg.plant.physics == PlantPhysics::Mujoco).then(|| {
@@ -95,11 +120,24 @@ pub fn sim(
         std::thread::spawn(move || watch_estimate(&instance, &stop))
     });
     let link = start_link(&cfg)?;
+    let fly = match uav_start {
+        Some(_) => Some(crate::cli::uav::FlyChild::spawn(
+            config,
+            &cfg,
+            uav_args,
+            duration + 5.0,
+        )?),
+        None => None,
+    };
     let recorder = start_recorder(&cfg)?;
     // The machine's own wake-up lateness beside the loop, so the loop's reads against it.
     let floor = FloorSleeper::start((1e9 / cfg.control_loop.rate_hz) as u64)?;
     let summary = run_service(&cfg, opts);
     let floor = floor.finish();
+    // The plant's judgement as the run ends, before a client still flying is stopped; the
+    // client ends by itself once landed or given up, else it is killed.
+    let uav_judge = plant.uav_judge();
+    let client = fly.and_then(|f| f.finish(Duration::from_secs(2)));
     watch_stop.store(true, Ordering::Relaxed);
     stop_link(link);
     stop_recorder(recorder);
@@ -143,8 +181,19 @@ pub fn sim(
             e.pairs, e.rms_mps[0], e.rms_mps[1], e.rms_mps[2], e.rms_xy_mps
         );
     }
+    let uav_section = uav_start.map(|start| {
+        let s = crate::cli::uav::section(
+            uav_args,
+            &start,
+            &uav_judge,
+            client.as_ref(),
+            sim_start_utc_ns,
+        );
+        println!("uav: {s}");
+        s
+    });
     if let Some(path) = summary_json {
-        let v = crate::cli::summary::run_json(
+        let mut v = crate::cli::summary::run_json(
             &summary,
             &cfg,
             plant.describe(),
@@ -153,6 +202,9 @@ pub fn sim(
             estimate.as_ref(),
             Some(&floor),
         );
+        if let (Some(s), Some(obj)) = (uav_section, v.as_object_mut()) {
+            obj.insert("uav".into(), s);
+        }
         std::fs::write(path, serde_json::to_string_pretty(&v)? + "\n")
             .with_context(|| format!("--summary-json {}", path.display()))?;
         println!("summary -> {}", path.display());

@@ -520,7 +520,14 @@ impl<P: Plant> Runner<P> {
         // Judged every step: a touchdown lasts a few milliseconds.
         // The same instants as the robot's truth (sampled right after this).
         let truth_due = self.plant.time_s() >= self.next_truth_s;
-        self.shared.uav.lock().unwrap().add(&t);
+        {
+            let mut judge = self.shared.uav.lock().unwrap();
+            let before = judge.touchdown.is_some();
+            judge.add(&t);
+            if !before && judge.touchdown.is_some() {
+                judge.touchdown_utc_ns = Some(utc);
+            }
+        }
         if truth_due && let Some((_, publisher)) = uav_io.and_then(|io| io.truth.as_ref()) {
             side.truth_seq += 1;
             let _ = publisher.send_copy(uav_truth_msg(&t, side.truth_seq, utc));

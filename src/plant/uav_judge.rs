@@ -15,12 +15,14 @@
 use nalgebra::Vector3;
 use serde::Serialize;
 
-use crate::plant::uav::{Touch, UavTruth, quat};
+use crate::plant::uav::{PLATE_HALF_M, REST_HEIGHT_M, Touch, UavTruth, quat};
 
 pub const TOUCHDOWN_SPEED_MAX_MPS: f64 = 0.5;
 /// How long the UAV must stay on the plate with its rotors idle.
 pub const STAY_S: f64 = 2.0;
 pub const CRASH_TILT_RAD: f64 = 1.0;
+/// Seated: the centre of mass within this of its rest height above the plate, m.
+pub const SEATED_M: f64 = 0.03;
 /// Climbed this far, the UAV is in flight, m.
 pub const AIRBORNE_M: f64 = 0.2;
 /// Rotors slower than this are idle, rad/s.
@@ -50,6 +52,8 @@ pub struct Touchdown {
 
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct UavJudge {
+    /// UTC of the touchdown, where the caller notes it (the plant's server does).
+    pub touchdown_utc_ns: Option<u64>,
     /// Touches count once the UAV has left the ground it starts on (every foot free, and
     /// its centre of mass this far above where it stood).
     pub airborne_s: Option<f64>,
@@ -117,28 +121,37 @@ impl UavJudge {
         if self.touchdown.is_none() {
             return;
         }
-        if t.feet
+        if let Some(f) = t
+            .feet
             .iter()
-            .any(|f| *f != Touch::Plate && *f != Touch::Nothing)
+            .find(|f| **f != Touch::Plate && **f != Touch::Nothing)
         {
-            self.missed = Some("a foot left the plate".into());
+            self.missed = Some(format!("a foot touched the {f:?}").to_lowercase());
             return;
         }
         let all_on = t.feet.iter().all(|f| *f == Touch::Plate);
         if all_on && self.all_feet_on_plate_s.is_none() {
             self.all_feet_on_plate_s = Some(t.time_s);
         }
+        // Where the UAV sits: its centre over the plate, the gear down on it (contacts of a
+        // foot on a trotting robot flicker, the position does not).
+        let p = t.in_plate_frame(t.pos_m);
+        let over = p[0].abs() <= PLATE_HALF_M[0] && p[1].abs() <= PLATE_HALF_M[1];
+        let seated = over && (p[2] - REST_HEIGHT_M).abs() <= SEATED_M;
         let idle = t.rotor_speed_radps.iter().all(|w| *w < IDLE_SPEED_RADPS);
-        if all_on && idle {
-            let since = *self.idle_on_plate_since_s.get_or_insert(t.time_s);
-            if t.time_s - since >= STAY_S {
-                self.stayed = true;
+        match (idle, self.idle_on_plate_since_s) {
+            (true, None) if all_on && seated => self.idle_on_plate_since_s = Some(t.time_s),
+            (true, Some(since)) => {
+                if !over {
+                    self.missed = Some("slid off the plate with the rotors idle".into());
+                } else if !seated {
+                    self.missed = Some("lifted off the plate with the rotors idle".into());
+                } else if t.time_s - since >= STAY_S {
+                    self.stayed = true;
+                }
             }
-        } else if idle && self.idle_on_plate_since_s.is_some() {
-            // Idle but no longer on four feet: it slid or bounced off.
-            self.missed = Some("slid off the plate with the rotors idle".into());
-        } else {
-            self.idle_on_plate_since_s = None;
+            (false, _) => self.idle_on_plate_since_s = None,
+            _ => {}
         }
     }
 
@@ -208,7 +221,12 @@ mod tests {
         assert_eq!(ground.verdict(), Verdict::Missed);
         let mut slid = flying();
         slid.add(&at(1.0, 0.612, -0.2, Touch::Plate, 0.0));
+        // A foot's contact flickers: still seated.
         slid.add(&at(1.5, 0.612, 0.0, Touch::Nothing, 0.0));
+        assert_eq!(slid.verdict(), Verdict::Pending);
+        let mut off = at(2.0, 0.612, 0.0, Touch::Plate, 0.0);
+        off.pos_m[1] = 0.25;
+        slid.add(&off);
         assert_eq!(slid.verdict(), Verdict::Missed);
     }
 }

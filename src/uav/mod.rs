@@ -8,9 +8,11 @@
 //! - [`safety`]: the Safety Period's two windowed conditions;
 //! - [`phase`]: acquisition / tracking / landing, aborts and retries;
 //! - [`target`]: the plate's position between marker fixes (himha's velocity, or none);
-//! - [`pilot`]: all of it together, fed by the client, no IO of its own.
+//! - [`pilot`]: all of it together, fed by the client, no IO of its own;
+//! - [`fly`]: the client's channels and its loop (`himha uav fly`).
 
 pub mod attitude;
+pub mod fly;
 pub mod law;
 pub mod phase;
 pub mod pilot;

@@ -65,8 +65,9 @@ impl PilotParams {
                 k_w: [1.0, 1.0, 0.4],
                 max_tilt_rad: 25f64.to_radians(),
             },
-            acquisition_kp: [0.6, 0.6, 0.8],
-            acquisition_ki: [0.05, 0.05, 0.05],
+            // The integral carries a walking robot's speed (0.3 m/s needs 1 m s of it).
+            acquisition_kp: [0.8, 0.8, 0.8],
+            acquisition_ki: [0.3, 0.3, 0.1],
             acquisition_v_max_mps: [1.5, 1.5, 0.8],
             k_v: [1.5, 1.5, 2.0],
             phase: PhaseParams {
@@ -100,7 +101,8 @@ impl PilotParams {
             },
             velocity_feed: true,
             climb_first_m: 0.6,
-            status_max_age_ns: 500_000_000,
+            // The link sends its status at 2 Hz outside docking, 50 Hz while docking.
+            status_max_age_ns: 1_200_000_000,
         }
     }
 }
@@ -183,7 +185,7 @@ impl Pilot {
             pi: PiAcquisition::new(
                 p.acquisition_kp,
                 p.acquisition_ki,
-                [1.0; 3],
+                [2.0; 3],
                 p.acquisition_v_max_mps,
             ),
             mixer: Mixer::new(),
