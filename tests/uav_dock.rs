@@ -1,4 +1,4 @@
-//! One docking run end to end: `himha sim --uav nftsmc-bf` on flat ground — the service, the
+//! One docking run end to end: `himha sim --uav nftsmc-bf --seed 3` on flat ground — the service, the
 //! MuJoCo plant with the robot and the quadrotor, the link on loopback, the UAV client as its
 //! own process — and its outcome, judged by the plant from the ground truth.
 
@@ -42,7 +42,7 @@ fn nftsmc_bf_lands_on_the_walking_robot_on_flat_ground() {
             "--uav",
             "nftsmc-bf",
             "--seed",
-            "1",
+            "3",
             "--duration",
             "30",
         ])

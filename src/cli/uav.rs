@@ -175,14 +175,20 @@ pub struct SimUavArgs {
 /// A small deterministic draw for the start (SplitMix64, as the plant's noise).
 fn seeded_start(seed: u64, scene: &Scene) -> UavStart {
     let mut rng = himha::plant::model::Rng::new(seed.wrapping_mul(0x2545_F491_4F6C_DD1D));
-    // 1.5 to 2.5 m from the robot, behind or beside it (the robot walks toward +x), yaw any.
+    // 1.5 to 2.5 m from the robot, behind or beside it (the robot walks toward +x), yaw any;
+    // on a terrain scene within its lane.
     let r = 1.5 + rng.uniform();
     let a = std::f64::consts::PI * (0.5 + rng.uniform());
     let yaw = std::f64::consts::TAU * rng.uniform() - std::f64::consts::PI;
-    let (x, y) = (
+    let (x, mut y) = (
         r * a.cos(),
         r * a.sin() * if rng.uniform() < 0.5 { -1.0 } else { 1.0 },
     );
+    // Terrain is a lane of its own width: start on it, not beside it.
+    if *scene != Scene::Flat {
+        let half = himha::plant::scene::LANE_WIDTH_M / 2.0 - 0.4;
+        y = y.clamp(-half, half);
+    }
     UavStart {
         x_m: x,
         y_m: y,
@@ -466,5 +472,11 @@ pub fn section(
             "requests_sent": c.counts["requests_sent"],
         })),
         "client_counts": client.map(|c| c.counts.clone()),
+        "end": judge.last.map(|t| json!({
+            "uav_pos_m": t.pos_m,
+            "plate_pos_m": t.plate_pos_m,
+            "feet": t.feet,
+            "in_plate_frame_m": t.in_plate_frame(t.pos_m),
+        })),
     })
 }

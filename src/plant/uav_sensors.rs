@@ -61,7 +61,9 @@ impl Default for SensorParams {
             marker_rate_hz: 30.0,
             marker_latency_s: 0.04,
             camera_half_fov_rad: 40f64.to_radians(),
-            marker_min_range_m: 0.15,
+            // A nested small tag at the centre keeps the marker readable down to the gear on
+            // the plate (the centre of mass 11 cm above it).
+            marker_min_range_m: 0.10,
             marker_max_range_m: 5.0,
             marker_max_view_rad: 60f64.to_radians(),
             marker_noise_m: 0.003,

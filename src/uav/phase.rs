@@ -7,6 +7,10 @@
 
 use serde::Serialize;
 
+/// The land detector wants the UAV within this of its rest height above the plate, m ...
+pub const SEATED_M: f64 = 0.04;
+/// ... by a plate estimate whose newest marker fix is younger than this, s.
+pub const SEATED_MARKER_AGE_S: f64 = 1.0;
 /// Tracking starts once the horizontal error is within this share of d_s.
 pub const ENTER_FRACTION: f64 = 0.6;
 
@@ -202,8 +206,15 @@ impl PhaseMachine {
                 } else if outside && !low {
                     Some(self.abort(t, Abort::FovViolated))
                 } else {
+                    // On the plate by its own estimate too: the set point alone is no proof
+                    // (a plate predicted too low would land the UAV in the air).
                     let pressing = self.height_setpoint_m(t) < p.rest_height_m;
-                    let quiet = pressing && i.relative_vz_mps.abs() < p.touchdown_speed_mps;
+                    let seated = i
+                        .height_above_plate_m
+                        .is_some_and(|h| h < p.rest_height_m + SEATED_M)
+                        && i.marker_age_s.is_some_and(|a| a < SEATED_MARKER_AGE_S);
+                    let quiet =
+                        pressing && seated && i.relative_vz_mps.abs() < p.touchdown_speed_mps;
                     if !quiet {
                         self.quiet_since_s = None;
                         None
@@ -288,10 +299,18 @@ mod tests {
         };
         assert_eq!(m.update(&blind), None);
         // The setpoint is below the gear from 6.13 s on; still for 0.2 s: landed.
+        // Still, but its estimate puts it 0.2 m above the plate: not landed.
+        let hovering = PhaseInputs {
+            relative_vz_mps: 0.02,
+            marker_age_s: Some(0.2),
+            ..blind
+        };
+        assert_eq!(m.update(&hovering.at(6.6)), None);
+        assert_eq!(m.update(&hovering.at(6.9)), None);
         let still = |t| {
             PhaseInputs {
-                relative_vz_mps: 0.02,
-                ..blind
+                height_above_plate_m: Some(0.12),
+                ..hovering
             }
             .at(t)
         };

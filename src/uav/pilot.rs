@@ -76,7 +76,7 @@ impl PilotParams {
                 descent_mps: 0.3,
                 acquire_detections: 5,
                 marker_lost_s: 0.5,
-                blind_below_m: 0.35,
+                blind_below_m: 0.45,
                 d_s_m: 0.5,
                 sp_timeout_s: 20.0,
                 max_retries: 3,
