@@ -31,6 +31,8 @@ pub const TOPIC_EST_VELOCITY: &str = "/himha/est_velocity";
 pub const TOPIC_RECORDER: &str = "/himha/recorder";
 /// The plant's ground truth (simulated plants), as JSON, stamped with its wall-clock time.
 pub const TOPIC_TRUTH: &str = "/himha/truth";
+/// The simulated UAV's ground truth and the plate's (`himha sim --uav`), as JSON.
+pub const TOPIC_UAV_TRUTH: &str = "/himha/uav_truth";
 
 /// Name of the metadata record a closed file ends with.
 pub const METADATA_RECORDER: &str = "himha.recorder";
@@ -43,6 +45,7 @@ const CH_POLICY: u16 = 5;
 const CH_EST_VELOCITY: u16 = 6;
 const CH_RECORDER: u16 = 7;
 const CH_TRUTH: u16 = 8;
+const CH_UAV_TRUTH: u16 = 9;
 
 /// How the recorder writes (from `[record]`, plus what the plots want to know of the robot).
 #[derive(Debug, Clone)]
@@ -216,6 +219,9 @@ pub fn record(s: &RecorderSettings, opts: &RecordOptions) -> Result<RecordReport
     // A simulated plant's ground truth, once it appears (a real robot has none).
     let mut truth = None;
     let mut truth_checked = Instant::now() - Duration::from_secs(1);
+    // The simulated UAV's, where `himha sim --uav` flies one.
+    let mut uav_truth = None;
+    let mut uav_checked = truth_checked;
     let ended_because = loop {
         if truth.is_none() && truth_checked.elapsed() >= Duration::from_secs(1) {
             truth_checked = Instant::now();
@@ -224,6 +230,20 @@ pub fn record(s: &RecorderSettings, opts: &RecordOptions) -> Result<RecordReport
         if let Some(t) = &truth {
             while let Ok(Some(sample)) = t.receive() {
                 rec.on_truth(sample.payload());
+            }
+        }
+        if uav_truth.is_none() && uav_checked.elapsed() >= Duration::from_secs(1) {
+            uav_checked = Instant::now();
+            uav_truth = ipcsvc::uav_subscriber::<crate::ipc::types::UavTruthMsg>(
+                &node,
+                &s.instance,
+                "uav_truth",
+                256,
+            )?;
+        }
+        if let Some(t) = &uav_truth {
+            while let Ok(Some(sample)) = t.receive() {
+                rec.on_uav_truth(sample.payload());
             }
         }
         let mut got = 0usize;
@@ -446,6 +466,25 @@ impl<'a> Session<'a> {
         b.clear();
         serde_json::to_writer(&mut *b, &TruthJson::new(t)).expect("JSON into memory");
         f.w.add_message(CH_TRUTH, t.seq as u32, t.utc_ns, t.utc_ns, b);
+    }
+
+    /// A UAV ground-truth sample, like the robot's.
+    fn on_uav_truth(&mut self, t: &crate::ipc::types::UavTruthMsg) {
+        let Some(f) = self.file.as_mut() else {
+            return;
+        };
+        let b = &mut self.buf;
+        b.clear();
+        let v = serde_json::json!({
+            "seq": t.seq, "utc_ns": t.utc_ns, "sim_time_s": t.sim_time_ns as f64 * 1e-9,
+            "pos_m": t.pos_m, "quat_wxyz": t.quat_wxyz, "vel_world_mps": t.vel_world_mps,
+            "ang_vel_body_radps": t.ang_vel_body_radps, "rotor_speed_radps": t.rotor_speed_radps,
+            "command": t.command, "feet": t.feet, "frame": t.frame,
+            "plate_pos_m": t.plate_pos_m, "plate_quat_wxyz": t.plate_quat_wxyz,
+            "plate_vel_mps": t.plate_vel_mps,
+        });
+        serde_json::to_writer(&mut *b, &v).expect("JSON into memory");
+        f.w.add_message(CH_UAV_TRUTH, t.seq as u32, t.utc_ns, t.utc_ns, b);
     }
 
     fn write_tick(&mut self, st: &LocoState, log_ns: u64, gap: u64) {
@@ -849,6 +888,12 @@ fn schemas() -> Vec<Schema> {
         "rpy_rad": vec_n(3), "tilt_rad": num, "height_m": num, "q_rad": vec_n(12),
         "foot_force_n": vec_n(4), "foot_contact": vec_n(4), "falls": int,
     });
+    let uav_truth = json!({
+        "seq": int, "utc_ns": int, "sim_time_s": num, "pos_m": vec_n(3), "quat_wxyz": vec_n(4),
+        "vel_world_mps": vec_n(3), "ang_vel_body_radps": vec_n(3),
+        "rotor_speed_radps": vec_n(4), "command": vec_n(4), "feet": vec_n(4), "frame": int,
+        "plate_pos_m": vec_n(3), "plate_quat_wxyz": vec_n(4), "plate_vel_mps": vec_n(3),
+    });
     let ros = |id, name: &str, text: String| Schema {
         id,
         name: name.to_owned(),
@@ -873,6 +918,7 @@ fn schemas() -> Vec<Schema> {
         js(5, "himha.PolicyStep", policy),
         js(6, "himha.Recorder", recorder),
         js(7, "himha.PlantTruth", truth),
+        js(8, "himha.UavTruth", uav_truth),
     ]
 }
 
@@ -944,6 +990,16 @@ fn channels(s: &RecorderSettings) -> Vec<Channel> {
             meta(&[(
                 "frame",
                 "trunk origin; vel_body_mps in the trunk frame".into(),
+            )]),
+        ),
+        ch(
+            CH_UAV_TRUTH,
+            8,
+            TOPIC_UAV_TRUTH,
+            "json",
+            meta(&[(
+                "frame",
+                "UAV centre of mass, world frame; plate top centre; feet 0 nothing 1 plate 2 ground 3 robot".into(),
             )]),
         ),
     ]
