@@ -14,7 +14,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::{SERVICE_TEST_BOUND, ServiceThread, bound, doing, join_within, test_name};
+use common::{SERVICE_TEST_BOUND, ServiceThread, bound, doing, test_name, within};
 use himha::config::Config;
 use himha::control::Mode;
 use himha::control::service::{RunSummary, ServiceError, ServiceOptions, run_service};
@@ -40,15 +40,6 @@ fn data_key(topic: &str, dds_type: &str, hash: &str) -> String {
 
 const ZENOH_TIMEOUT: Duration = Duration::from_secs(15);
 const STOP_TIMEOUT: Duration = Duration::from_secs(5);
-
-fn within<T: Send + 'static>(
-    timeout: Duration,
-    what: &str,
-    f: impl FnOnce() -> T + Send + 'static,
-) -> T {
-    doing(&test_name(), what);
-    join_within(std::thread::spawn(f), timeout, what, String::new)
-}
 
 fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0")

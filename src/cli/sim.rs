@@ -226,11 +226,15 @@ pub fn sim(
     Ok(3)
 }
 
-fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
-    let start = Instant::now();
+/// A node named `name` and a command client of the service on `instance`, waiting up to 10 s
+/// from `start` for the service to create its IPC (right after it loads the policy).
+pub(crate) fn client_when_up(
+    instance: &str,
+    name: &str,
+    start: Instant,
+) -> Result<(ipcsvc::IpcNode, ipcsvc::CommandClient)> {
     let node = loop {
-        // The service creates its IPC right after loading the policy.
-        match ipcsvc::node(instance, &format!("himha_demo_{}", std::process::id())) {
+        match ipcsvc::node(instance, &format!("{name}_{}", std::process::id())) {
             Ok(n) => break n,
             Err(e) if start.elapsed() > Duration::from_secs(10) => return Err(e.into()),
             Err(_) => std::thread::sleep(Duration::from_millis(50)),
@@ -243,6 +247,12 @@ fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
             Err(_) => std::thread::sleep(Duration::from_millis(50)),
         }
     };
+    Ok((node, client))
+}
+
+fn demo_script(instance: &str, stand_s: f64, duration: f64) -> Result<()> {
+    let start = Instant::now();
+    let (_node, client) = client_when_up(instance, "himha_demo", start)?;
     // The script starts once the robot answers: a stand before its first state is refused.
     loop {
         match ipcsvc::latest_state(instance, Duration::from_millis(500)) {

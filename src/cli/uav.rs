@@ -349,23 +349,7 @@ pub fn client_view(path_text: &str) -> Option<ClientView> {
 /// `walk_until_s`; the UAV asks for docking itself, over the link.
 pub fn walk_script(instance: &str, stand_s: f64, vx: f32, walk_until_s: f64) -> Result<()> {
     let start = Instant::now();
-    let node = loop {
-        match ipcsvc::node(
-            instance,
-            &format!("himha_uav_script_{}", std::process::id()),
-        ) {
-            Ok(n) => break n,
-            Err(e) if start.elapsed() > Duration::from_secs(10) => return Err(e.into()),
-            Err(_) => std::thread::sleep(Duration::from_millis(50)),
-        }
-    };
-    let client = loop {
-        match ipcsvc::command_client(&node, instance) {
-            Ok(c) => break c,
-            Err(e) if start.elapsed() > Duration::from_secs(10) => return Err(e.into()),
-            Err(_) => std::thread::sleep(Duration::from_millis(50)),
-        }
-    };
+    let (_node, client) = crate::cli::sim::client_when_up(instance, "himha_uav_script", start)?;
     let t0 = Instant::now();
     let at = |s: f64| {
         if let Some(d) = (t0 + Duration::from_secs_f64(s)).checked_duration_since(Instant::now()) {

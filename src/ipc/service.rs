@@ -117,8 +117,11 @@ pub fn instance_config(instance: &str) -> Result<Config, IpcError> {
     Ok(cfg)
 }
 
+/// An iceoryx2 node of an instance's processes.
+pub type IpcNode = Node<ipc::Service>;
+
 /// An iceoryx2 node of this instance. Signals are left to himha.
-pub fn node(instance: &str, name: &str) -> Result<Node<ipc::Service>, IpcError> {
+pub fn node(instance: &str, name: &str) -> Result<IpcNode, IpcError> {
     set_log_level(LogLevel::Error);
     let cfg = instance_config(instance)?;
     NodeBuilder::new()
