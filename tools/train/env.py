@@ -72,6 +72,19 @@ class EnvConfig:
     levels: int = 10
     columns: list = field(default_factory=lambda: list(T.TYPES_10))
     terrain_seed: int = 0
+    # what a level means, (level 1, top level); None: the legacy scale (T.Scale.legacy)
+    stairs_m: tuple | None = None       # step height
+    slope_deg: tuple | None = None      # incline of the slope tiles
+    rough_m: tuple | None = None        # noise amplitude of the rough and rough-slope tiles
+    # an episode placed on the flat row 0 of its column whatever its level (the level is left alone)
+    flat_prob: float = 0.0
+    # an episode on its curriculum tile that walks forward out of it: one heading held by a
+    # proportional yaw command (legged_gym's heading mode), vx from 0.3 m/s up with D = 0 and
+    # 0.1 m/s up to the docking limit with D = 1, so that the promotion distance can be met
+    terrain_cmd_prob: float = 0.0
+    heading_gain: float = 0.5
+    # a docking episode moves up only if mean |g_xy|^2 from 1 s after each request stays below this
+    dock_level_tilt: float = 0.0025
     base_height_target: float = 0.34
     tracking_sigma: float = 0.15     # HIMLoco 0.25; tighter against the speed undershoot seen at 0.25
     air_time_target: float = 0.25
@@ -134,7 +147,10 @@ class AliengoEnv:
         elif cfg.terrain == "flat":
             self.terrain = T.training_terrain(levels=1, columns=["flat"] * 4, flat=True)
         else:
-            self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed)
+            legacy = T.Scale.legacy(cfg.levels)
+            scale = T.Scale(cfg.stairs_m or legacy.step_m, cfg.slope_deg or legacy.slope_deg,
+                            cfg.rough_m or legacy.rough_m)
+            self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed, scale=scale)
         self.hmap = self.terrain.hmap
         # where a docking episode may be placed on a slope flank
         self.slope_cols = [i for i, k in enumerate(self.terrain.columns) if k in ("slope", "rough_slope")]
@@ -193,8 +209,15 @@ class AliengoEnv:
         self.level = np.zeros(E, dtype=np.int64)
         self.col = self.rng.integers(0, len(self.terrain.columns), E)
         self.origin = np.zeros((E, 2))
+        self.dock_level = np.zeros(E, dtype=np.int64)   # the level of docking episodes (<= level)
         self.on_flank = np.zeros(E, bool)
-        self.cmd_dist = np.zeros(E)
+        self.on_flat = np.zeros(E, bool)
+        self.heading_mode = np.zeros(E, bool)
+        self.heading = np.zeros(E)
+        self.whole = np.zeros(E, bool)     # the episode ran from its reset
+        self.max_dist = np.zeros(E)        # furthest from the start this episode (m)
+        self.cmd_disp = np.zeros((E, 2))   # where the commands would have taken it (world frame, m)
+        self.cmd_reach = np.zeros(E)       # the furthest of those
         self.dock_time = np.zeros(E)
         self.dock_tilt = np.zeros(E)
         self.since_dock_on = np.zeros(E)    # s since D became 1 (0 while D = 0)
@@ -208,6 +231,7 @@ class AliengoEnv:
         self._key_qpos = m0.key_qpos[0].copy()
         self.reset_idx(np.arange(E))
         self.ep_len[:] = self.rng.integers(0, self.max_ep, E)  # spread the resets in time
+        self.whole[:] = False   # ... so the first episodes are partial: the curriculum skips them
         self._compute_obs(np.ones(E, bool), fresh=np.arange(E))
 
     # ------------------------------------------------------------------ commands / docking
@@ -242,6 +266,12 @@ class AliengoEnv:
         cmd[small, :2] = 0.0
         stand = self.rng.random(n) < c.stand_prob
         cmd[stand] = 0.0
+        hm = self.heading_mode[ids]
+        if hm.any():  # forward along the episode's heading; the yaw rate is set every step
+            lo = np.where(dock, 0.1, 0.3)[hm]
+            hi = np.where(dock, c.dock_vx[1], max(vx1, 0.31))[hm]
+            cmd[hm] = 0.0
+            cmd[hm, 0] = self.rng.uniform(lo, hi)
         self.commands[ids] = cmd
         self.cmd_timer[ids] = c.command_resample_s
 
@@ -259,6 +289,20 @@ class AliengoEnv:
         self.cmd_timer -= self.dt
         resample = np.union1d(flip, np.nonzero(self.cmd_timer <= 0)[0]).astype(np.int64)
         self._resample_commands(resample)
+        self._steer()
+
+    def _steer(self):
+        """Heading mode: the yaw-rate command turns the robot back to its episode's heading."""
+        hm = self.heading_mode
+        if not hm.any():
+            return
+        err = np.angle(np.exp(1j * (self.heading[hm] - self._yaw()[hm])))
+        lim = np.where(self.docking[hm] > 0.5, self.cfg.dock_wz, self._ranges()[2])
+        self.commands[hm, 2] = np.clip(self.cfg.heading_gain * err, -lim, lim)
+
+    def _yaw(self):
+        q = self.state[:, 4:8]
+        return np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
 
     # ------------------------------------------------------------------ reset
     def reset_idx(self, ids):
@@ -274,7 +318,7 @@ class AliengoEnv:
         ramp = min(1.0, self.cmd_progress / 0.5)
         p_dock = c.dock_episode_prob_early + ramp * (c.dock_episode_prob - c.dock_episode_prob_early)
         self.dock_enabled[ids] = self.rng.random(n) < p_dock
-        cx, cy = self.terrain.tile_centre(self.level[ids], self.col[ids])
+        cx, cy = self.terrain.tile_centre(self.episode_level(ids), self.col[ids])
         yaw = self.rng.uniform(-np.pi, np.pi, n) if self.spawn_yaw is None else self.spawn_yaw[ids]
         if self.spawn_xy is not None:
             cx, cy = self.spawn_xy[ids, 0].copy(), self.spawn_xy[ids, 1].copy()
@@ -285,6 +329,8 @@ class AliengoEnv:
             cx = cx + self.rng.uniform(-0.8, 0.8, n)
             cy = cy + self.rng.uniform(-0.8, 0.8, n)
         self.on_flank[ids] = False
+        self.on_flat[ids] = False
+        self.heading_mode[ids] = False
         slope_cols = self.slope_cols
         if (c.dock_slope_prob > 0 or c.slope_walk_prob > 0) and c.terrain == "curriculum" \
                 and self.spawn_xy is None and slope_cols:
@@ -299,6 +345,14 @@ class AliengoEnv:
                 sx, sy = self._flank_point(sx, sy, k)
                 cx[sel], cy[sel] = sx, sy
                 self.on_flank[ids[sel]] = True
+        if c.terrain == "curriculum" and self.spawn_xy is None:
+            # flat row 0 of the same column
+            flat = ~self.on_flank[ids] & (self.rng.random(n) < c.flat_prob)
+            cx[flat] -= self.episode_level(ids[flat]) * T.TILE
+            self.on_flat[ids[flat]] = True
+            tile = ~self.on_flank[ids] & ~flat
+            self.heading_mode[ids] = tile & (self.rng.random(n) < c.terrain_cmd_prob)
+            self.heading[ids] = yaw
         self.origin[ids] = np.stack([cx, cy], 1)
         qpos = np.tile(self._key_qpos, (n, 1))
         qpos[:, 0] = cx
@@ -333,7 +387,10 @@ class AliengoEnv:
         self.dq_prev[ids] = qvel[:, 6:]
         self.force[ids] = 0.0
         self.push_timer[ids] = self.rng.uniform(0.3, 1.0, n) * c.push_interval_s
-        self.cmd_dist[ids] = 0.0
+        self.whole[ids] = True
+        self.max_dist[ids] = 0.0
+        self.cmd_disp[ids] = 0.0
+        self.cmd_reach[ids] = 0.0
         self.dock_time[ids] = 0.0
         self.dock_tilt[ids] = 0.0
         self.since_dock_on[ids] = 0.0
@@ -361,30 +418,61 @@ class AliengoEnv:
         ox, oy = np.meshgrid(off, off)
         return self.hmap.height_at(np.asarray(x)[:, None] + ox.ravel(), np.asarray(y)[:, None] + oy.ravel()).max(1)
 
+    def episode_level(self, ids):
+        """The tile level of the episode an env starts: docking episodes have their own."""
+        return np.where(self.dock_enabled[ids], self.dock_level[ids], self.level[ids])
+
     def _curriculum(self, ids):
-        """Terrain levels (D-conditioned) at the end of an episode; the very first reset only places."""
+        """Terrain levels at the end of an episode (legged_gym's rule, conditioned on D); the very
+        first reset only places.
+
+        Up: the robot got further than half a tile from its start. Down: it got less than half as
+        far as its commands asked (after a fall, as if they had run on to the episode's end). A
+        docking episode moves its own level, which stays at or below the env's D = 0 level, and
+        moves up only if it also held the trunk level from 1 s after each request. Episodes placed
+        elsewhere (a slope flank, the flat row) and the partial first ones leave the levels alone."""
         if self.cfg.terrain in ("flat", "custom") or not hasattr(self, "_started"):
             self._started = True
             return
-        dist = np.linalg.norm(self._base_xy()[ids] - self.origin[ids], axis=1)
-        up = (dist > T.TILE / 2) & (dist > 0.5 * self.cmd_dist[ids])
-        # a docking episode only moves up if it held the torso level while docking
-        docked = self.dock_time[ids] > 1.0
+        c = self.cfg
+        dist = self.max_dist[ids]
+        up = dist > T.TILE / 2
+        down = (dist < 0.5 * self.cmd_reach[ids]) & ~up
+        dock = self.dock_enabled[ids]
+        settled = self.dock_time[ids] > 1.0
         tilt = self.dock_tilt[ids] / np.maximum(self.dock_time[ids], 1e-6)
-        up &= ~docked | (tilt < 0.0025)
-        down = (dist < 0.4 * self.cmd_dist[ids]) & ~up
-        # an episode placed on a slope flank was not on its curriculum tile
-        placed = self.on_flank[ids]
-        up &= ~placed
-        down &= ~placed
-        lv = self.level[ids] + up.astype(int) - down.astype(int)
+        up &= ~dock | ~settled | (tilt < c.dock_level_tilt)
+        counted = ~(self.on_flank[ids] | self.on_flat[ids]) & self.whole[ids]
+        up &= counted
+        down &= counted
+        lv = self.episode_level(ids) + up.astype(int) - down.astype(int)
         if self.terrain_unlocked:
             self.max_level = self.terrain.levels - 1
         top = lv > self.max_level
         lv = np.clip(lv, 0, self.max_level)
         if self.max_level > 0:  # solved the hardest level: a random level (legged_gym)
             lv[top] = self.rng.integers(0, self.max_level + 1, int(top.sum()))
-        self.level[ids] = lv
+        d0 = ids[~dock & counted]
+        self.level[d0] = lv[~dock & counted]
+        d1 = ids[dock & counted]
+        self.dock_level[d1] = lv[dock & counted]
+        self.dock_level[ids] = np.minimum(self.dock_level[ids], self.level[ids])
+        for name, sel in (("d0", ~dock & counted), ("d1", dock & counted)):
+            if sel.any():
+                self.episode_log.setdefault(f"level_up_{name}", []).append(float(up[sel].mean()))
+                self.episode_log.setdefault(f"level_down_{name}", []).append(float(down[sel].mean()))
+
+    def level_stats(self) -> dict:
+        """Mean and highest level per terrain type, for D = 0 ("lvl/") and docking ("lvl_dock/")."""
+        out = {}
+        kinds = np.asarray(self.terrain.columns)[self.col]
+        for kind in dict.fromkeys(self.terrain.columns):
+            sel = kinds == kind
+            if sel.any():
+                out[f"lvl/{kind}"] = float(self.level[sel].mean())
+                out[f"lvl_max/{kind}"] = int(self.level[sel].max())
+                out[f"lvl_dock/{kind}"] = float(self.dock_level[sel].mean())
+        return out
 
     # ------------------------------------------------------------------ physics
     def _base_xy(self):
@@ -433,9 +521,10 @@ class AliengoEnv:
         # D schedule and docking statistics
         d1 = self.docking > 0.5
         self.since_dock_on = np.where(d1, self.since_dock_on + self.dt, 0.0)
-        self.dock_time[d1] += self.dt
-        self.dock_tilt[d1] += (q["grav"][d1, 0] ** 2 + q["grav"][d1, 1] ** 2) * self.dt
-        self.cmd_dist += np.linalg.norm(self.commands[:, :2], axis=1) * self.dt
+        settled = d1 & (self.since_dock_on > 1.0)   # the levelling is asked for within 1 s
+        self.dock_time[settled] += self.dt
+        self.dock_tilt[settled] += (q["grav"][settled, 0] ** 2 + q["grav"][settled, 1] ** 2) * self.dt
+        self._track_distances(fell)
         self._update_docking()
         # the estimator's targets: the next step's clean observation and body velocity
         next_clean = q["clean_obs"]
@@ -452,6 +541,18 @@ class AliengoEnv:
         self._compute_obs(fresh_mask, q=q)
         self.dq_prev[:] = self.state[:, 26:38]
         return self.history, self.critic_obs, rew, done, info
+
+    def _track_distances(self, fell):
+        """How far the robot got from its start and how far its commands would have taken it."""
+        self.max_dist = np.maximum(self.max_dist, np.linalg.norm(self._base_xy() - self.origin, axis=1))
+        yaw = self._yaw()
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        v = self.commands
+        self.cmd_disp += np.stack([cy * v[:, 0] - sy * v[:, 1], sy * v[:, 0] + cy * v[:, 1]], 1) * self.dt
+        self.cmd_reach = np.maximum(self.cmd_reach, np.linalg.norm(self.cmd_disp, axis=1))
+        if fell.any():
+            left_s = (self.max_ep - self.ep_len[fell]) * self.dt
+            self.cmd_reach[fell] += np.linalg.norm(v[fell, :2], axis=1) * left_s
 
     def _quantities(self, ids=None):
         s = self.state
@@ -583,7 +684,7 @@ class AliengoEnv:
             v[ids] = 0.0
         self.episode_log.setdefault("ep_len_s", []).append(float(np.mean(secs)))
         self.episode_log.setdefault("terrain_level", []).append(float(np.mean(self.level)))
-        # |g_xy| (RMS over the time with D = 1) of the episodes that docked on a slope flank
+        # |g_xy| (RMS from 1 s after each request) of the episodes that docked on a slope flank
         sl = ids[self.on_flank[ids] & (self.dock_time[ids] > 1.0)]
         if len(sl):
             tilt = np.sqrt(self.dock_tilt[sl] / self.dock_time[sl])

@@ -18,7 +18,8 @@ RES = 0.1           # m per height sample (hfield collisions cost ~4x more at 0.
 PLATFORM = 2.0      # m, flat square at the centre of sloped and stair tiles
 STEP_WIDTH = 0.30   # m
 
-# column types, HIMLoco's proportions over 10 columns
+# column types, HIMLoco's proportions over 10 columns ("rough": flat ground with noise)
+KINDS = ("flat", "slope", "rough_slope", "rough", "stairs_up", "stairs_down", "discrete")
 TYPES_10 = ["slope", "rough_slope", "rough_slope", "stairs_up", "stairs_up", "stairs_up",
             "stairs_down", "stairs_down", "stairs_down", "discrete"]
 
@@ -105,15 +106,45 @@ def discrete(height: float, n: int, rng, count: int = 40) -> np.ndarray:
     return h
 
 
-def tile(kind: str, difficulty: float, n: int, rng) -> np.ndarray:
-    """One tile at difficulty in [0, 1]; difficulty 0 is flat ground for every kind."""
+@dataclass(frozen=True)
+class Scale:
+    """What a curriculum level means: each pair is (level 1, top level), linear in between; level
+    0 is flat ground. Slopes are linear in their rise per metre (tan), given in degrees."""
+
+    step_m: tuple = (0.2 / 9, 0.20)
+    slope_deg: tuple = (float(np.degrees(np.arctan(0.6 / 9))), float(np.degrees(np.arctan(0.6))))
+    rough_m: tuple = (0.05 / 9, 0.05)
+
+    @staticmethod
+    def legacy(levels: int) -> "Scale":
+        """runs himha1-4: 0.20 m x d steps, 0.6 x d rise (31 degrees at the top), 0.05 x d noise,
+        d = level / top level."""
+        top = max(levels - 1, 1)
+        return Scale((0.2 / top, 0.2), tuple(float(np.degrees(np.arctan(0.6 * f))) for f in (1 / top, 1.0)),
+                     (0.05 / top, 0.05))
+
+    def at(self, level: int, levels: int) -> dict:
+        """step (m), slope (rise per metre) and noise amplitude (m) of a level."""
+        if level <= 0:
+            return {"step": 0.0, "slope": 0.0, "rough": 0.0}
+        f = (level - 1) / max(levels - 2, 1)
+        lerp = lambda ab: ab[0] + f * (ab[1] - ab[0])  # noqa: E731
+        t0, t1 = np.tan(np.radians(self.slope_deg))
+        return {"step": lerp(self.step_m), "slope": float(t0 + f * (t1 - t0)), "rough": lerp(self.rough_m)}
+
+
+def tile(kind: str, difficulty: float, n: int, rng, values: dict | None = None) -> np.ndarray:
+    """One tile at difficulty in [0, 1]; difficulty 0 is flat ground for every kind. values (from
+    Scale.at) gives the step, slope and noise; without it, the legacy scale of difficulty."""
     d = float(difficulty)
-    slope = 0.6 * d            # rise per metre (0.6 = 31 degrees)
-    step = 0.20 * d            # m
+    v = values or {"step": 0.20 * d, "slope": 0.6 * d, "rough": 0.05 * d}
+    slope, step = v["slope"], v["step"]
     if kind == "slope":
         return pyramid_slope(slope if rng.random() < 0.5 else -slope, n)
     if kind == "rough_slope":
-        return pyramid_slope(slope if rng.random() < 0.5 else -slope, n) + rough(0.05 * d, n, rng)
+        return pyramid_slope(slope if rng.random() < 0.5 else -slope, n) + rough(v["rough"], n, rng)
+    if kind == "rough":
+        return rough(v["rough"], n, rng)
     if kind == "stairs_up":
         return pyramid_stairs(-step, n)   # the robot starts on the low centre and climbs out
     if kind == "stairs_down":
@@ -137,9 +168,10 @@ class TrainingTerrain:
 
 
 def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: int = 0,
-                     flat: bool = False) -> TrainingTerrain:
+                     flat: bool = False, scale: Scale | None = None) -> TrainingTerrain:
     """levels x len(columns) tiles of TILE m, x = level direction, y = column direction, with a
-    flat border. Row (level) 0 is flat. flat=True gives one flat map of the same size."""
+    flat border. Row (level) 0 is flat. flat=True gives one flat map of the same size. scale says
+    what a level means (default: the legacy one)."""
     columns = list(columns or TYPES_10)
     rng = np.random.default_rng(seed)
     n = int(round(TILE / RES))
@@ -151,7 +183,8 @@ def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: i
         for lv in range(levels):
             d = lv / max(levels - 1, 1)
             for ci, kind in enumerate(columns):
-                h[nb + ci * n: nb + (ci + 1) * n, nb + lv * n: nb + (lv + 1) * n] = tile(kind, d, n, rng)
+                values = None if scale is None else scale.at(lv, levels)
+                h[nb + ci * n: nb + (ci + 1) * n, nb + lv * n: nb + (lv + 1) * n] = tile(kind, d, n, rng, values)
     return TrainingTerrain(HeightMap(h, x0=-BORDER, y0=-BORDER, res=RES), levels, columns)
 
 

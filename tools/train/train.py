@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import terrain as T
 from .env import AliengoEnv, EnvConfig, RewardWeights
 from .nets import HIMActorCritic
 
@@ -48,6 +49,8 @@ class PPOConfig:
     curriculum_ang: float = 0.6     # ... and yaw tracking above this share
     std_max: float = 0.0          # > 0: clamp the action std from above after every update
     save_every: int = 50
+    keep: int = 0          # > 0: keep only the newest `keep` model_<iter>.pt ...
+    keep_every: int = 0    # ... and those whose iteration is a multiple of this
 
 
 class Runner:
@@ -75,11 +78,27 @@ class Runner:
         infos = {"total_steps": int(self.total_steps), "wall_s": float(self.wall), "lr": float(self.lr),
                  "cmd_progress": float(env.cmd_progress), "terrain_unlocked": bool(env.terrain_unlocked),
                  "max_level": int(env.max_level), "levels": [int(v) for v in env.level],
+                 "dock_levels": [int(v) for v in env.dock_level], "cols": [int(v) for v in env.col],
+                 "columns": list(env.terrain.columns),
                  "terrain": env.cfg.terrain, "actor_hidden": list(self.cfg.actor_hidden), "critic_hidden": list(self.cfg.critic_hidden)}
+        tmp = path.with_name(path.name + ".tmp")   # a kill mid-write leaves the old file whole
         torch.save({"model_state_dict": self.net.state_dict(),
                     "optimizer_state_dict": self.opt.state_dict(),
                     "estimator_optimizer_state_dict": self.est_opt.state_dict(),
-                    "iter": int(self.iter), "infos": infos}, path)
+                    "iter": int(self.iter), "infos": infos}, tmp)
+        os.replace(tmp, path)
+        return path
+
+    def checkpoint(self):
+        """model_<iter>.pt and model_latest.pt (what a resume starts from); older numbered
+        checkpoints pruned as cfg.keep / cfg.keep_every say."""
+        path = self.save()
+        self.save(self.run_dir / "model_latest.pt")
+        if self.cfg.keep > 0:
+            numbered = sorted((int(p.stem[6:]), p) for p in self.run_dir.glob("model_*.pt") if p.stem[6:].isdigit())
+            for it, p in numbered[:-self.cfg.keep]:
+                if not (self.cfg.keep_every and it % self.cfg.keep_every == 0):
+                    p.unlink()
         return path
 
     def load(self, path):
@@ -100,6 +119,13 @@ class Runner:
         if lv:
             lv = np.asarray(lv)[: env.num_envs]
             env.level[: len(lv)] = np.clip(lv, 0, env.max_level)
+        # the columns and the docking levels, if the checkpoint has them for this terrain
+        if inf.get("cols") and inf.get("columns") == list(env.terrain.columns):
+            cols = np.asarray(inf["cols"])[: env.num_envs]
+            env.col[: len(cols)] = cols
+            dl = np.asarray(inf.get("dock_levels") or [])[: env.num_envs]
+            env.dock_level[: len(dl)] = np.clip(dl, 0, env.max_level)
+        env.dock_level[:] = np.minimum(env.dock_level, env.level)
 
     # -------------------------------------------------------------- training
     def learn(self, num_iters: int, log_path: Path | None = None, quiet=False):
@@ -179,7 +205,7 @@ class Runner:
                    "fps": round(E * T / dt_it), "t_sim": round(t_sim, 3), "t_collect": round(t_collect, 3),
                    "t_update": round(dt_it - t_collect, 3), "mean_step_reward": rew_sum / T,
                    "lr": self.lr, "cmd_progress": env.cmd_progress, "max_level": env.max_level,
-                   **stats, **{f"ep/{k}": v for k, v in ep.items()}}
+                   **stats, **{f"ep/{k}": v for k, v in ep.items()}, **env.level_stats()}
             if logf:
                 logf.write(json.dumps(rec) + "\n")
                 logf.flush()
@@ -190,7 +216,7 @@ class Runner:
                       f"vel_loss {stats['est_vel_loss']:.4f} std {stats['std']:.3f} prog {env.cmd_progress:.2f} "
                       f"lvl {ep.get('terrain_level', float('nan')):.2f}", flush=True)
             if c.save_every and self.iter % c.save_every == 0:
-                self.save()
+                self.checkpoint()
         if logf:
             logf.close()
 
@@ -279,9 +305,13 @@ class Runner:
 # Options that set one field of the environment's configuration (EnvConfig) or of its reward
 # weights (EnvConfig.rewards); an option left out (None) keeps the dataclass's default.
 ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max_level", "dock_start_prob",
-               "slope_walk_prob", "stand_prob")
+               "slope_walk_prob", "stand_prob", "flat_prob", "terrain_cmd_prob", "dock_level_tilt",
+               "stairs_m", "slope_deg", "rough_m", "columns")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel",
                   "dock_track")
+
+
+PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m")
 
 
 def make_env_config(args, terrain) -> EnvConfig:
@@ -290,8 +320,15 @@ def make_env_config(args, terrain) -> EnvConfig:
         for name in names:
             value = getattr(args, name)
             if value is not None:
-                setattr(target, name, value)
+                setattr(target, name, tuple(value) if name in PAIR_OPTIONS else value)
     return cfg
+
+
+def reset_levels(env: AliengoEnv, top: int, rng) -> None:
+    """Every env's D = 0 level drawn in 0..top, its docking level in 0..that level."""
+    top = min(top, env.terrain.levels - 1)
+    env.level[:] = rng.integers(0, top + 1, env.num_envs)
+    env.dock_level[:] = rng.integers(0, env.level + 1)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -308,6 +345,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--actor-hidden", type=int, nargs=3, default=[128, 64, 32])
     ap.add_argument("--critic-hidden", type=int, nargs=3, default=[256, 128, 64])
     ap.add_argument("--save-every", type=int, default=50)
+    ap.add_argument("--keep", type=int, default=0,
+                    help="keep only the newest N model_<iter>.pt (0: all); model_latest.pt is always written")
+    ap.add_argument("--keep-every", type=int, default=0,
+                    help="with --keep: also keep the checkpoints whose iteration is a multiple of this")
     ap.add_argument("--std-max", type=float, default=0.35,
                     help="upper bound on the action std (the deterministic policy must walk by itself)")
     ap.add_argument("--entropy-coef", type=float, default=0.005)
@@ -335,9 +376,25 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--dock-track", type=float, default=None,
                     help="weight of the D = 1 penalty on the horizontal speed error, linear (negative)")
     ap.add_argument("--stand-prob", type=float, default=None, help="share of zero commands")
+    ap.add_argument("--columns", nargs="+", choices=T.KINDS, default=None,
+                    help="terrain type of each curriculum column (default: HIMLoco's proportions)")
+    ap.add_argument("--stairs-m", type=float, nargs=2, default=None, metavar=("FIRST", "TOP"),
+                    help="step height at level 1 and at the top level (default: 0.2 x level / top)")
+    ap.add_argument("--slope-deg", type=float, nargs=2, default=None, metavar=("FIRST", "TOP"),
+                    help="incline of the slope tiles at level 1 and at the top level (default: rise 0.6 x level / top)")
+    ap.add_argument("--rough-m", type=float, nargs=2, default=None, metavar=("FIRST", "TOP"),
+                    help="noise amplitude of the rough tiles at level 1 and at the top level")
+    ap.add_argument("--flat-prob", type=float, default=None,
+                    help="share of episodes placed on the flat row of their column (levels left alone)")
+    ap.add_argument("--terrain-cmd-prob", type=float, default=None,
+                    help="share of episodes on their curriculum tile that walk forward along one heading")
+    ap.add_argument("--dock-level-tilt", type=float, default=None,
+                    help="a docking episode moves up only if its mean |g_xy|^2 from 1 s after each request is below this")
     ap.add_argument("--resume", type=Path, default=None)
     ap.add_argument("--reset-curriculum", action="store_true",
                     help="with --resume: start the command curriculum over (flat ground, forward first)")
+    ap.add_argument("--reset-levels", type=int, default=None, metavar="N",
+                    help="with --resume: terrain levels drawn anew in 0..N (a terrain whose levels mean something else)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=2, help="MuJoCo rollout threads")
     ap.add_argument("--torch-threads", type=int, default=1,
@@ -363,6 +420,7 @@ def main(argv=None) -> int:
     env_cfg = make_env_config(args, start)
     ppo = PPOConfig(steps_per_env=args.steps_per_env, actor_hidden=tuple(args.actor_hidden),
                     critic_hidden=tuple(args.critic_hidden), save_every=args.save_every,
+                    keep=args.keep, keep_every=args.keep_every,
                     std_max=args.std_max, entropy_coef=args.entropy_coef, desired_kl=args.desired_kl)
     env = AliengoEnv(env_cfg, seed=args.seed, nthread=args.threads)
     switch = None
@@ -377,6 +435,8 @@ def main(argv=None) -> int:
             env.terrain_unlocked = False
             env.max_level = 0
             env.level[:] = 0
+        if args.reset_levels is not None:
+            reset_levels(runner.env, args.reset_levels, np.random.default_rng(args.seed))
         print(f"resumed from {args.resume} at iteration {runner.iter}", flush=True)
     (args.run_dir / "config.json").write_text(json.dumps(
         {"argv": sys.argv[1:], "env": dataclasses.asdict(env_cfg), "ppo": dataclasses.asdict(ppo),
@@ -385,7 +445,7 @@ def main(argv=None) -> int:
     try:
         runner.learn(args.iters, args.run_dir / "log.jsonl", quiet=args.quiet)
     finally:
-        runner.save()
+        runner.checkpoint()
     return 0
 
 

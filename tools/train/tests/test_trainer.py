@@ -233,10 +233,11 @@ def test_docking_episodes_placed_on_slope_flanks():
     env.max_level = 3
     env.reset_idx(np.arange(32))
     assert (env.level == 2).all()
-    # the robots stand there in the default pose without falling over
-    for _ in range(25):
+    # the robots stand there in the default pose without falling over at once (a spawn into the
+    # ground ends within a few steps; later, a zero action may sink on the steepest rough flank)
+    for _ in range(10):
         _, _, _, done, _ = env.step(np.zeros((32, 12)))
-    assert (env.ep_len == 25).all(), "a robot placed on a slope fell at once"
+    assert (env.ep_len == 10).all(), "a robot placed on a slope fell at once"
 
 
 def test_episodes_without_docking_walk_on_slope_flanks_with_d_0():
@@ -367,10 +368,216 @@ def test_training_options_set_their_fields_and_leave_the_rest_alone():
     from tools.train import train as TR
     base = TR.make_env_config(TR.parser().parse_args(["--run-dir", "x"]), "flat")
     assert base == EnvConfig(num_envs=base.num_envs, num_models=base.num_models, terrain="flat")
+    scalars = [n for n in TR.ENV_OPTIONS + TR.REWARD_OPTIONS if n not in TR.PAIR_OPTIONS + ("columns",)]
     argv = ["--run-dir", "x"]
-    for i, name in enumerate(TR.ENV_OPTIONS + TR.REWARD_OPTIONS):
+    for i, name in enumerate(scalars):
         argv += ["--" + name.replace("_", "-"), str(i + 2)]
+    for i, name in enumerate(TR.PAIR_OPTIONS):
+        argv += ["--" + name.replace("_", "-"), str(i + 0.5), str(i + 1.5)]
+    argv += ["--columns", "rough", "stairs_up"]
     cfg = TR.make_env_config(TR.parser().parse_args(argv), "flat")
-    for i, name in enumerate(TR.ENV_OPTIONS + TR.REWARD_OPTIONS):
+    for i, name in enumerate(scalars):
         target = cfg if name in TR.ENV_OPTIONS else cfg.rewards
         assert getattr(target, name) == i + 2, name
+    for i, name in enumerate(TR.PAIR_OPTIONS):
+        assert getattr(cfg, name) == (i + 0.5, i + 1.5), name
+    assert cfg.columns == ["rough", "stairs_up"]
+
+
+# ----------------------------------------------------------------------------- the open curriculum
+
+def _tile(tt, level, col):
+    n = int(round(T.TILE / T.RES))
+    nb = int(round(T.BORDER / T.RES))
+    return tt.hmap.heights[nb + col * n: nb + (col + 1) * n, nb + level * n: nb + (level + 1) * n]
+
+
+def test_terrain_scale_says_what_a_level_is():
+    """Stairs from 5 cm at level 1 to 20 cm at the top, slopes to 25 degrees, rough ground with
+    its noise amplitude; level 0 flat; without a scale, the legacy one (0.20 m x level / top)."""
+    cols = ["stairs_up", "stairs_down", "slope", "rough"]
+    sc = T.Scale(step_m=(0.05, 0.20), slope_deg=(3.0, 25.0), rough_m=(0.01, 0.05))
+    tt = T.training_terrain(levels=10, columns=cols, seed=0, scale=sc)
+    for lv, step in ((1, 0.05), (5, 0.05 + 4 / 8 * 0.15), (9, 0.20)):
+        for col in (0, 1):
+            rises = np.abs(np.diff(_tile(tt, lv, col)[40]))
+            np.testing.assert_allclose(rises[rises > 1e-9].max(), step, atol=1e-9)
+        grad = np.abs(np.diff(_tile(tt, lv, 2)[40, 5:25])) / T.RES
+        want = np.tan(np.radians(3.0)) + (lv - 1) / 8 * (np.tan(np.radians(25.0)) - np.tan(np.radians(3.0)))
+        np.testing.assert_allclose(grad, want, rtol=1e-6)
+    rough = _tile(tt, 9, 3)
+    assert 0.04 < np.abs(rough).max() <= 0.05 and abs(rough.mean()) < 0.01
+    assert np.all(_tile(tt, 0, 0) == 0) and np.all(_tile(tt, 0, 3) == 0)
+    legacy = T.training_terrain(levels=10, columns=cols, seed=0, scale=T.Scale.legacy(10))
+    np.testing.assert_allclose(legacy.hmap.heights, T.training_terrain(levels=10, columns=cols, seed=0).hmap.heights,
+                               atol=1e-12)
+    # the environment builds its terrain from its configuration's scale
+    env = AliengoEnv(EnvConfig(num_envs=2, num_models=1, terrain="curriculum", levels=10, columns=cols,
+                               stairs_m=(0.05, 0.20), slope_deg=(3.0, 25.0), rough_m=(0.01, 0.05),
+                               randomise=False), seed=0, nthread=1)
+    np.testing.assert_allclose(env.hmap.heights, tt.hmap.heights)
+
+
+def _curriculum_env(n=8, **kw):
+    cfg = EnvConfig(num_envs=n, num_models=1, terrain="curriculum", levels=10,
+                    columns=["stairs_up", "slope"], randomise=False, **kw)
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    env.terrain_unlocked = True
+    env.max_level = 9
+    return env
+
+
+def test_levels_move_by_legged_gyms_rule_conditioned_on_d():
+    """Up past half a tile; down under half the commanded distance; a docking episode moves its
+    own level, only up if it held the trunk level, never above the env's D = 0 level; episodes
+    placed on a flank or the flat row leave the levels alone."""
+    env = _curriculum_env(8)
+    ids = np.arange(8)
+    env.level[:] = 4
+    env.dock_level[:] = [2, 2, 2, 2, 2, 2, 4, 2]
+    env.dock_enabled[:] = [False, False, False, True, True, True, True, False]
+    env.max_dist[:] = [4.5, 3.0, 1.0, 4.5, 4.5, 1.0, 4.5, 4.5]
+    env.cmd_reach[:] = [6.0, 5.0, 6.0, 3.0, 3.0, 6.0, 3.0, 6.0]
+    env.dock_time[:] = 3.0
+    env.dock_tilt[:] = [0, 0, 0, 0.001 * 3, 0.01 * 3, 0, 0, 0]
+    env.on_flank[:] = False
+    env.on_flat[:] = False
+    env.on_flank[7] = True
+    env.whole[:] = False                         # the first, partial episodes do not count
+    env._curriculum(ids)
+    assert (env.level == 4).all() and env.pop_episode_log() == {}
+    env.whole[:] = True
+    env._curriculum(ids)
+    assert list(env.level) == [5, 4, 3, 4, 4, 4, 4, 4]
+    #  D = 0: up, stays (3 m of a 5 m command), down; docking: up (levelled), stays (tilted),
+    #  down, capped at the D = 0 level; on a flank: unchanged
+    assert list(env.dock_level) == [2, 2, 2, 3, 2, 1, 4, 2]
+    log = env.pop_episode_log()
+    assert np.isclose(log["level_up_d0"], 1 / 3) and np.isclose(log["level_down_d0"], 1 / 3)
+    assert np.isclose(log["level_up_d1"], 2 / 4) and np.isclose(log["level_down_d1"], 1 / 4)
+    # the docking level follows the D = 0 level down
+    env.dock_enabled[:] = False
+    env.on_flank[:] = False
+    env.max_dist[:] = 0.0
+    env.cmd_reach[:] = 6.0
+    env._curriculum(ids)
+    assert (env.level == [4, 3, 2, 3, 3, 3, 3, 3]).all() and (env.dock_level <= env.level).all()
+
+
+def test_a_fall_counts_the_commanded_distance_to_the_episodes_end():
+    env = _curriculum_env(2)
+    env.commands[:] = [[0.5, 0.0, 0.0], [0.5, 0.0, 0.0]]
+    env.cmd_disp[:] = 0.0
+    env.cmd_reach[:] = 0.0
+    env.ep_len[:] = env.max_ep - 500          # 10 s left
+    env.origin[:] = env.state[:, 1:3] - [3.0, 4.0]
+    env.max_dist[:] = [1.0, 6.0]
+    env._track_distances(np.array([True, False]))
+    np.testing.assert_allclose(env.cmd_reach, [0.5 * env.dt + 0.5 * 10.0, 0.5 * env.dt])
+    np.testing.assert_allclose(env.max_dist, [5.0, 6.0])    # the furthest it got
+
+
+def test_terrain_commands_walk_forward_along_one_heading():
+    """terrain_cmd_prob 1: every episode on its curriculum tile walks forward (from 0.3 m/s with
+    D = 0, 0.1-0.3 with D = 1), no side step, and its yaw command turns it back to its heading."""
+    env = _curriculum_env(64, terrain_cmd_prob=1.0, stand_prob=0.5, dock_episode_prob=0.5,
+                          dock_episode_prob_early=0.5, dock_start_prob=1.0, slope_walk_prob=0.3)
+    env.cmd_progress = 1.0
+    env.reset_idx(np.arange(64))
+    hm = env.heading_mode
+    assert (hm == ~env.on_flank).all() and hm.sum() > 20
+    d1 = env.docking > 0.5
+    assert (env.commands[hm & ~d1, 0] >= 0.3).all() and (env.commands[hm & ~d1, 0] <= 1.0).all()
+    assert (env.commands[hm & d1, 0] >= 0.1).all() and (env.commands[hm & d1, 0] <= 0.3).all()
+    assert (env.commands[hm, 1] == 0).all()
+    env.heading[:] = env._yaw() + 0.3           # to its left: turn left, at most the limit
+    env._steer()
+    want = np.where(d1, np.minimum(0.5 * 0.3, env.cfg.dock_wz), 0.5 * 0.3)
+    np.testing.assert_allclose(env.commands[hm, 2], want[hm], atol=1e-9)
+    off = _curriculum_env(16)
+    assert not off.heading_mode.any()
+
+
+def test_flat_share_starts_on_the_flat_row_and_leaves_levels_alone():
+    env = _curriculum_env(16, flat_prob=1.0)
+    env.whole[:] = True
+    env.level[:] = 6
+    env.dock_level[:] = 3
+    env.max_dist[:] = 0.0
+    env.cmd_reach[:] = 6.0
+    env.reset_idx(np.arange(16))
+    assert env.on_flat.all()
+    x = env.state[:, 1]
+    assert ((x > 0.0) & (x < T.TILE)).all(), x       # row 0
+    assert np.all(env.hmap.height_at(env.state[:, 1], env.state[:, 2]) == 0.0)
+    env.reset_idx(np.arange(16))
+    assert (env.level == 6).all() and (env.dock_level == 3).all()
+
+
+def test_level_statistics_are_logged_per_type_and_resumed(tmp_path):
+    env = _curriculum_env(8)
+    env.level[:] = [1, 2, 3, 4, 5, 6, 7, 8]
+    env.dock_level[:] = [0, 1, 2, 3, 4, 5, 6, 7]
+    env.col[:] = [0, 0, 0, 0, 1, 1, 1, 1]
+    st = env.level_stats()
+    assert st == {"lvl/stairs_up": 2.5, "lvl_max/stairs_up": 4, "lvl_dock/stairs_up": 1.5,
+                  "lvl/slope": 6.5, "lvl_max/slope": 8, "lvl_dock/slope": 5.5}
+    runner = Runner(env, PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    runner.learn(1, tmp_path / "log.jsonl", quiet=True)
+    rec = json.loads((tmp_path / "log.jsonl").read_text().splitlines()[-1])
+    assert {"lvl/stairs_up", "lvl_dock/slope", "lvl_max/slope"} <= set(rec)
+    levels, dock, cols = env.level.copy(), env.dock_level.copy(), env.col.copy()
+    ck = runner.save()
+    r2 = Runner(_curriculum_env(8), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    r2.env.col[:] = 1 - cols
+    r2.load(ck)
+    assert (r2.env.level == levels).all() and (r2.env.dock_level == dock).all() and (r2.env.col == cols).all()
+    from tools.train import plot
+    assert plot.main([str(tmp_path), "--out", str(tmp_path / "c.png")]) == 0
+    assert (tmp_path / "c.png").stat().st_size > 10_000
+    series = plot.level_series(plot.load(tmp_path), "lvl_dock/")
+    assert set(series) == {"stairs_up", "slope"} and len(series["slope"]) == 1
+
+
+def test_reset_levels_draws_d0_and_docking_levels():
+    from tools.train import train as TR
+    env = _curriculum_env(200)
+    TR.reset_levels(env, 2, np.random.default_rng(0))
+    assert set(env.level) == {0, 1, 2} and (env.dock_level <= env.level).all() and env.dock_level.max() == 2
+
+
+def test_checkpoints_pruned_and_latest_written(tmp_path):
+    """--keep 2 --keep-every 4 with a checkpoint every iteration: the two newest, the multiples
+    of 4 and model_latest.pt (the last iteration) stay; no temporary file is left."""
+    runner = Runner(_small_env(), PPOConfig(steps_per_env=2, save_every=1, keep=2, keep_every=4), tmp_path)
+    runner.learn(9, None, quiet=True)
+    assert sorted(p.name for p in tmp_path.glob("model_*")) == [
+        "model_4.pt", "model_8.pt", "model_9.pt", "model_latest.pt"]
+    assert torch.load(tmp_path / "model_latest.pt", weights_only=True)["iter"] == 9
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_train_command_line_runs_resumes_and_keeps_the_terrain_options(tmp_path):
+    """The command line end to end, in a subprocess (bounded): a short run with the open-curriculum
+    options, then a resume from model_latest.pt with its levels drawn anew."""
+    import subprocess
+    import sys
+    run = tmp_path / "run"
+    common = [sys.executable, "-m", "tools.train.train", "--run-dir", str(run), "--num-envs", "4",
+              "--num-models", "1", "--terrain", "curriculum", "--levels", "3", "--steps-per-env", "4",
+              "--threads", "1", "--torch-threads", "1", "--save-every", "1", "--keep", "1", "--quiet",
+              "--columns", "rough", "stairs_up", "--stairs-m", "0.05", "0.2", "--slope-deg", "3", "25",
+              "--rough-m", "0.01", "0.05", "--flat-prob", "0.1", "--terrain-cmd-prob", "0.5",
+              "--dock-level-tilt", "0.002"]
+    env = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(common + ["--iters", "2"], cwd=_ROOT, capture_output=True, text=True, timeout=240, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    cfg = json.loads((run / "config.json").read_text())["env"]
+    assert cfg["columns"] == ["rough", "stairs_up"] and cfg["stairs_m"] == [0.05, 0.2] and cfg["flat_prob"] == 0.1
+    r = subprocess.run(common + ["--iters", "1", "--resume", str(run / "model_latest.pt"), "--reset-levels", "1"],
+                       cwd=_ROOT, capture_output=True, text=True, timeout=240, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "at iteration 2" in r.stdout
+    assert sorted(p.name for p in run.glob("model_*")) == ["model_3.pt", "model_latest.pt"]
+    rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [x["iter"] for x in rows] == [1, 2, 3] and "lvl/stairs_up" in rows[-1]
