@@ -148,9 +148,9 @@ class AliengoEnv:
             self.terrain = T.training_terrain(levels=1, columns=["flat"] * 4, flat=True)
         else:
             legacy = T.Scale.legacy(cfg.levels)
-            scale = T.Scale(cfg.stairs_m or legacy.step_m, cfg.slope_deg or legacy.slope_deg,
-                            cfg.rough_m or legacy.rough_m)
-            self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed, scale=scale)
+            self.scale = T.Scale(cfg.stairs_m or legacy.step_m, cfg.slope_deg or legacy.slope_deg,
+                                 cfg.rough_m or legacy.rough_m)
+            self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed, scale=self.scale)
         self.hmap = self.terrain.hmap
         # where a docking episode may be placed on a slope flank
         self.slope_cols = [i for i, k in enumerate(self.terrain.columns) if k in ("slope", "rough_slope")]
@@ -215,6 +215,7 @@ class AliengoEnv:
         self.heading_mode = np.zeros(E, bool)
         self.heading = np.zeros(E)
         self.whole = np.zeros(E, bool)     # the episode ran from its reset
+        self.on_judged = None              # f(ids, up, down) for the episodes the curriculum judges
         self.max_dist = np.zeros(E)        # furthest from the start this episode (m)
         self.cmd_disp = np.zeros((E, 2))   # where the commands would have taken it (world frame, m)
         self.cmd_reach = np.zeros(E)       # the furthest of those
@@ -445,6 +446,8 @@ class AliengoEnv:
         counted = ~(self.on_flank[ids] | self.on_flat[ids]) & self.whole[ids]
         up &= counted
         down &= counted
+        if self.on_judged is not None and counted.any():
+            self.on_judged(ids[counted], up[counted], down[counted])
         lv = self.episode_level(ids) + up.astype(int) - down.astype(int)
         if self.terrain_unlocked:
             self.max_level = self.terrain.levels - 1

@@ -4,6 +4,7 @@
     python3 -m tools.train.evaluate slope  CKPT --out DIR [--slope-deg 5 10 15]   # D = 0 / D = 1 uphill
     python3 -m tools.train.evaluate fig5   CKPT --out DIR   # the paper's Fig. 5 protocol
     python3 -m tools.train.evaluate table1 CKPT --out DIR [--runs 32]   # the Table I tracks
+    python3 -m tools.train.evaluate terrain CKPT --out DIR [--levels 1 3 5 7 9]  # the curriculum's rule
     python3 -m tools.train.evaluate all    CKPT --out DIR
 
 Each writes <name>.json (and .npz traces) in DIR. The evaluation model is the nominal one (no
@@ -268,15 +269,69 @@ def eval_table1(net, out: Path, runs=32, max_s=140.0):
     return res
 
 
+def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type=16, nthread=1):
+    """The terrain curriculum's rule at fixed levels: per terrain type of the run's curriculum
+    (its columns and scale from run_cfg, a config.json "env"), per_type robots start on the tile
+    of each level, each walks one whole episode forward along a heading (the --terrain-cmd-prob
+    episodes, D = 0, vx 0.3-1.0), and the rule says up, down or stay. A type "passes" a level when
+    at least half of its robots would move up."""
+    kinds = list(dict.fromkeys(run_cfg.get("columns") or T.TYPES_10))
+    n = per_type * len(kinds)
+    res = {"levels": {}, "per_type": per_type}
+    for lv in levels:
+        cfg = EnvConfig(num_envs=n, num_models=1, terrain="curriculum", levels=int(run_cfg.get("levels", 10)),
+                        columns=kinds, stairs_m=run_cfg.get("stairs_m"), slope_deg=run_cfg.get("slope_deg"),
+                        rough_m=run_cfg.get("rough_m"), terrain_cmd_prob=1.0, dock_episode_prob=0.0,
+                        dock_episode_prob_early=0.0, stand_prob=0.0, noise_level=0.0, max_delay_steps=1,
+                        push_interval_s=1e9, force_max=0.0, randomise=False, default_start_prob=1.0)
+        env = AliengoEnv(cfg, seed=lv, nthread=nthread)
+        env.cmd_progress, env.terrain_unlocked, env.max_level = 1.0, True, cfg.levels - 1
+        env.col[:] = np.repeat(np.arange(len(kinds)), per_type)
+        env.level[:] = min(lv, cfg.levels - 1)
+        env.reset_idx(np.arange(n))
+        env.whole[:] = True
+        env.ep_len[:] = 0
+        outcome = {}
+
+        def judged(ids, up, down, env=env, outcome=outcome):
+            for i, u, d in zip(ids, up, down):
+                outcome.setdefault(int(i), (bool(u), bool(d), bool(env.ep_len[i] < env.max_ep), float(env.max_dist[i])))
+
+        env.on_judged = judged
+        hist, _ = env.observations()
+        for _ in range(env.max_ep + 1):
+            with torch.no_grad():
+                a = net.act_mean(torch.as_tensor(hist, dtype=torch.float32)).numpy()
+            hist, *_ = env.step(a)
+            if len(outcome) == n:
+                break
+        row = {}
+        for ci, kind in enumerate(kinds):
+            o = np.array([outcome[i] for i in range(ci * per_type, (ci + 1) * per_type) if i in outcome], float)
+            row[kind] = {"runs": len(o), "up": float(o[:, 0].mean()), "down": float(o[:, 1].mean()),
+                         "falls": float(o[:, 2].mean()), "mean_furthest_m": float(o[:, 3].mean())}
+        res["levels"][str(lv)] = {"terrain": {k: round(v, 4) for k, v in env.scale.at(lv, cfg.levels).items()}, **row}
+        print(f"level {lv}", json.dumps(res["levels"][str(lv)]), flush=True)
+    res["highest_passed"] = {k: max([int(lv) for lv, row in res["levels"].items() if row[k]["up"] >= 0.5], default=0)
+                             for k in kinds}
+    print("highest level passed", json.dumps(res["highest_passed"]), flush=True)
+    (out / "terrain.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["walk", "slope", "fig5", "table1", "all"])
+    ap.add_argument("what", choices=["walk", "slope", "fig5", "table1", "terrain", "all"])
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--runs", type=int, default=32, help="Table I runs per track")
     ap.add_argument("--slope-deg", type=float, nargs="+", default=[15.0],
                     help="inclines of the slope protocol, degrees")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--levels", type=int, nargs="+", default=[1, 3, 5, 7, 9], help="levels of the terrain probe")
+    ap.add_argument("--per-type", type=int, default=16, help="robots per terrain type and level (terrain probe)")
+    ap.add_argument("--run-config", type=Path, default=None,
+                    help="the run's config.json for the terrain probe (default: beside the checkpoint)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -290,6 +345,10 @@ def main(argv=None) -> int:
         eval_fig5(net, args.out)
     if args.what in ("table1", "all"):
         eval_table1(net, args.out, args.runs)
+    if args.what in ("terrain", "all"):
+        cfg_path = args.run_config or args.checkpoint.parent / "config.json"
+        run_cfg = json.loads(cfg_path.read_text())["env"] if cfg_path.exists() else {}
+        eval_terrain(net, args.out, run_cfg, args.levels, args.per_type, args.threads)
     return 0
 
 

@@ -581,3 +581,20 @@ def test_train_command_line_runs_resumes_and_keeps_the_terrain_options(tmp_path)
     assert sorted(p.name for p in run.glob("model_*")) == ["model_3.pt", "model_latest.pt"]
     rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert [x["iter"] for x in rows] == [1, 2, 3] and "lvl/stairs_up" in rows[-1]
+
+
+def test_terrain_probe_judges_whole_episodes_per_type(tmp_path):
+    """evaluate terrain: every robot's first whole episode on its level's tile is judged once, per
+    type, with the run's own terrain scale."""
+    from tools.train import evaluate as V
+    runner = Runner(_small_env(), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    net = V.load_policy(runner.save(tmp_path / "model_0.pt"))
+    run_cfg = {"columns": ["rough", "stairs_up", "rough"], "levels": 4, "stairs_m": [0.05, 0.2]}
+    res = V.eval_terrain(net, tmp_path, run_cfg, levels=(2,), per_type=2)
+    row = res["levels"]["2"]
+    assert set(row) == {"terrain", "rough", "stairs_up"}
+    assert np.isclose(row["terrain"]["step"], 0.125)
+    for kind in ("rough", "stairs_up"):
+        assert row[kind]["runs"] == 2 and 0 <= row[kind]["up"] + row[kind]["down"] <= 1
+    assert set(res["highest_passed"]) == {"rough", "stairs_up"}
+    assert json.loads((tmp_path / "terrain.json").read_text())["per_type"] == 2
