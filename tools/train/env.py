@@ -72,6 +72,7 @@ class EnvConfig:
     levels: int = 10
     columns: list = field(default_factory=lambda: list(T.TYPES_10))
     terrain_seed: int = 0
+    border_m: float = T.BORDER          # flat ground around the tiles (runs up to himha5 8296: 4 m)
     # what a level means, (level 1, top level); None: the legacy scale (T.Scale.legacy)
     stairs_m: tuple | None = None       # step height
     slope_deg: tuple | None = None      # incline of the slope tiles
@@ -145,12 +146,13 @@ class AliengoEnv:
         if cfg.terrain == "custom":
             self.terrain = T.TrainingTerrain(hmap, 1, ["custom"])
         elif cfg.terrain == "flat":
-            self.terrain = T.training_terrain(levels=1, columns=["flat"] * 4, flat=True)
+            self.terrain = T.training_terrain(levels=1, columns=["flat"] * 4, flat=True, border=cfg.border_m)
         else:
             legacy = T.Scale.legacy(cfg.levels)
             self.scale = T.Scale(cfg.stairs_m or legacy.step_m, cfg.slope_deg or legacy.slope_deg,
                                  cfg.rough_m or legacy.rough_m)
-            self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed, scale=self.scale)
+            self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed, scale=self.scale,
+                                              border=cfg.border_m)
         self.hmap = self.terrain.hmap
         # where a docking episode may be placed on a slope flank
         self.slope_cols = [i for i, k in enumerate(self.terrain.columns) if k in ("slope", "rough_slope")]

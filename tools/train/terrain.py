@@ -13,7 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 TILE = 8.0          # m, one curriculum tile
-BORDER = 4.0        # m of flat ground around the map
+# m of flat ground around the map: wider than a 20 s walk at 1 m/s from an edge tile's centre
+# takes a robot beyond its tile (the height field is the only ground; past it a robot falls)
+BORDER = 18.0
 RES = 0.1           # m per height sample (hfield collisions cost ~4x more at 0.05)
 PLATFORM = 2.0      # m, flat square at the centre of sloped and stair tiles
 STEP_WIDTH = 0.30   # m
@@ -168,14 +170,14 @@ class TrainingTerrain:
 
 
 def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: int = 0,
-                     flat: bool = False, scale: Scale | None = None) -> TrainingTerrain:
+                     flat: bool = False, scale: Scale | None = None, border: float = BORDER) -> TrainingTerrain:
     """levels x len(columns) tiles of TILE m, x = level direction, y = column direction, with a
     flat border. Row (level) 0 is flat. flat=True gives one flat map of the same size. scale says
-    what a level means (default: the legacy one)."""
+    what a level means (default: the legacy one); border the flat ground around the tiles (m)."""
     columns = list(columns or TYPES_10)
     rng = np.random.default_rng(seed)
     n = int(round(TILE / RES))
-    nb = int(round(BORDER / RES))
+    nb = int(round(border / RES))
     ny = len(columns) * n + 2 * nb + 1
     nx = levels * n + 2 * nb + 1
     h = np.zeros((ny, nx))
@@ -185,7 +187,7 @@ def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: i
             for ci, kind in enumerate(columns):
                 values = None if scale is None else scale.at(lv, levels)
                 h[nb + ci * n: nb + (ci + 1) * n, nb + lv * n: nb + (lv + 1) * n] = tile(kind, d, n, rng, values)
-    return TrainingTerrain(HeightMap(h, x0=-BORDER, y0=-BORDER, res=RES), levels, columns)
+    return TrainingTerrain(HeightMap(h, x0=-border, y0=-border, res=RES), levels, columns)
 
 
 # ----------------------------------------------------------------------------- evaluation tracks

@@ -598,3 +598,17 @@ def test_terrain_probe_judges_whole_episodes_per_type(tmp_path):
         assert row[kind]["runs"] == 2 and 0 <= row[kind]["up"] + row[kind]["down"] <= 1
     assert set(res["highest_passed"]) == {"rough", "stairs_up"}
     assert json.loads((tmp_path / "terrain.json").read_text())["per_type"] == 2
+
+
+def test_the_ground_reaches_further_than_an_episode_walks():
+    """A robot at the centre of a corner tile walking 20 s at 1 m/s away from the tiles stays on
+    the height field (past it there is no ground): the border is wider than 20 m minus half a
+    tile, on every side."""
+    env = _curriculum_env(2)
+    h = env.hmap
+    tiles_x, tiles_y = env.terrain.levels * T.TILE, len(env.terrain.columns) * T.TILE
+    reach = 20.0 * 1.0 - (T.TILE / 2 - 0.8)   # spawned 0.8 m off the centre toward the edge
+    assert -h.x0 >= reach and -h.y0 >= reach
+    assert h.x0 + h.size_x - tiles_x >= reach and h.y0 + h.size_y - tiles_y >= reach
+    assert env.cfg.border_m == T.BORDER
+    assert np.all(h.height_at(np.array([h.x0 + 0.05]), np.array([h.y0 + 0.05])) == 0.0)
