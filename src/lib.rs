@@ -4,6 +4,7 @@
 //! `docs/architecture.md` for the flow of one tick and the module boundaries.
 
 pub mod cdr;
+pub mod clock;
 pub mod config;
 pub mod control;
 pub mod ipc;
@@ -13,4 +14,5 @@ pub mod policy;
 pub mod record;
 pub mod replay;
 pub mod robot;
+pub mod scene;
 pub mod uav;

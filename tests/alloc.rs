@@ -10,8 +10,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
+use himha::clock::monotonic_ns;
 use himha::config::Config;
-use himha::control::rt::{LoopState, RtLoop, monotonic_ns};
+use himha::control::rt::{LoopState, RtLoop};
 use himha::control::{Controller, Envelope, Mode, Request};
 use himha::ipc::ring;
 use himha::ipc::wake::Wake;

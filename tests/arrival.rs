@@ -12,8 +12,9 @@ use std::time::{Duration, Instant};
 
 use common::{SERVICE_TEST_BOUND, ServiceThread, bound, doing, test_name, within};
 
+use himha::clock::monotonic_ns;
 use himha::config::Config;
-use himha::control::rt::{LoopState, RtLoop, monotonic_ns};
+use himha::control::rt::{LoopState, RtLoop};
 use himha::control::service::{ServiceOptions, run_service};
 use himha::control::{Controller, Envelope, Mode, Request};
 use himha::ipc::ring;

@@ -11,10 +11,10 @@
 
 use std::fmt;
 
+use crate::clock::monotonic_ns;
 use crate::config::{Config, PdMode};
 use crate::control::pd::{JointLimits, pd_torques, torque_limited_targets};
 use crate::control::policy_step::{InferError, PolicyEngine, PolicyRunner};
-use crate::control::rt::monotonic_ns;
 use crate::control::stance::Stance;
 pub use crate::control::supervisor::BadFrame;
 pub use crate::control::supervisor::ClearRefusal;

@@ -9,17 +9,16 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
+use crate::clock::{monotonic_ns, realtime_ns, sleep_until, thread_cpu_ns};
 use crate::control::controller::{BadFrame, Controller, Envelope, Reply, TickInput, Watch};
 use crate::control::signals;
-use crate::control::timing::{CONTROL, POLICY, RECEIVE, SEND, SNAPSHOT, TickTiming};
+use crate::control::timing::{CONTROL, LATE_FRACTION, POLICY, RECEIVE, SEND, SNAPSHOT, TickTiming};
 use crate::ipc::ring::{Consumer, Producer};
 use crate::ipc::types::{LocoState, StateArrival};
 use crate::ipc::wake::{self, Wake};
 use crate::policy::PolicyEngine;
 use crate::robot::udp::{Implausible, RobotLink};
 
-/// A tick that starts later than this fraction of a period after its deadline is late.
-pub(crate) const LATE_FRACTION: u64 = 10;
 /// The wait for the robot's answer ends this fraction of a period before the next deadline, so
 /// the deadline itself is still met by `clock_nanosleep`.
 const ANSWER_GUARD_FRACTION: u64 = 8;
@@ -38,38 +37,6 @@ pub struct LoopCounters {
     pub max_compute_ns: u64,
     /// Tick timings the loop could not hand to the IPC thread.
     pub timings_dropped: u64,
-}
-
-use crate::ipc::wake::clock_ns;
-pub use crate::ipc::wake::monotonic_ns;
-
-/// Reads CLOCK_THREAD_CPUTIME_ID: the CPU time the calling thread has used (ns). A system call
-/// (no vDSO), unlike the monotonic clock.
-pub fn thread_cpu_ns() -> u64 {
-    clock_ns(libc::CLOCK_THREAD_CPUTIME_ID)
-}
-
-/// Reads CLOCK_REALTIME (ns since the Unix epoch).
-pub fn realtime_ns() -> u64 {
-    clock_ns(libc::CLOCK_REALTIME)
-}
-
-/// Sleeps until the absolute monotonic time `deadline_ns`.
-pub(crate) fn sleep_until(deadline_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
-    };
-    // SAFETY: valid timespec; EINTR just wakes us early and the loop re-checks the time.
-    while unsafe {
-        libc::clock_nanosleep(
-            libc::CLOCK_MONOTONIC,
-            libc::TIMER_ABSTIME,
-            &ts,
-            std::ptr::null_mut(),
-        )
-    } == libc::EINTR
-    {}
 }
 
 /// Everything the loop thread owns.

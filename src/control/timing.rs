@@ -12,7 +12,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
-use crate::control::rt::{monotonic_ns, sleep_until, thread_cpu_ns};
+use crate::clock::{monotonic_ns, sleep_until, thread_cpu_ns};
 use crate::control::stats::{Histogram, Percentiles};
 use crate::ipc::service::{IpcError, iox, latest_subscriber, node, service_name};
 
@@ -24,6 +24,9 @@ pub const PHASES: [&str; 5] = [
     "encode_send",
     "snapshot",
 ];
+/// A tick that starts later than this fraction of a period after its deadline is late.
+pub(crate) const LATE_FRACTION: u64 = 10;
+
 pub const RECEIVE: usize = 0;
 pub const CONTROL: usize = 1;
 pub const POLICY: usize = 2;
@@ -374,7 +377,7 @@ impl FloorSleeper {
         let h = self.handle.join().unwrap_or_default();
         Floor {
             lateness: h.percentiles(),
-            late: h.count_above_ns(self.period_ns / crate::control::rt::LATE_FRACTION),
+            late: h.count_above_ns(self.period_ns / LATE_FRACTION),
         }
     }
 }

@@ -23,8 +23,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 
+use crate::clock::monotonic_ns;
 use crate::ipc::types::{CommandMsg, LocoState, PlantTruth, ReplyMsg, RequestStamp, StateArrival};
-use crate::ipc::wake::monotonic_ns;
 
 pub type StatePublisher = Publisher<ipc::Service, LocoState, ()>;
 pub type StateSubscriber = Subscriber<ipc::Service, LocoState, ()>;

@@ -12,13 +12,13 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::{Node, ipc};
 use zenoh::Wait;
 
+use crate::clock::monotonic_ns;
 use crate::config::LinkConfig;
 use crate::control::Mode;
 use crate::ipc::service::{
     self as ipcsvc, ArrivalSubscriber, CommandClient, EventListener, PendingReply, StateSubscriber,
 };
 use crate::ipc::types::{CommandMsg, LocoState, SOURCE_UAV_LINK, StateArrival, kind};
-use crate::ipc::wake::monotonic_ns;
 use crate::ipc::wake::{self, Wake};
 use crate::link::calm::{CalmParams, CalmWindow, roll_pitch};
 use crate::link::cdr::{Imu, Stamp, TwistStamped};
