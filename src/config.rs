@@ -1121,7 +1121,7 @@ impl Config {
         );
         p.range("plant.truth_rate_hz", pl.truth_rate_hz, 1.0, 1000.0);
         let mj = &pl.mujoco;
-        if let Err(e) = mj.scene.parse::<crate::plant::Scene>() {
+        if let Err(e) = mj.scene.parse::<crate::scene::Scene>() {
             p.push(format!("plant.mujoco.scene: {e}"));
         }
         p.range(

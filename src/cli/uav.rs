@@ -186,7 +186,7 @@ fn seeded_start(seed: u64, scene: &Scene) -> UavStart {
     );
     // Terrain is a lane of its own width: start on it, not beside it.
     if *scene != Scene::Flat {
-        let half = himha::plant::scene::LANE_WIDTH_M / 2.0 - 0.4;
+        let half = himha::scene::LANE_WIDTH_M / 2.0 - 0.4;
         y = y.clamp(-half, half);
     }
     UavStart {

@@ -7,16 +7,15 @@
 
 pub mod model;
 pub mod mujoco;
-pub mod scene;
 pub mod server;
 pub mod truth;
 pub mod uav;
 pub mod uav_judge;
 pub mod uav_sensors;
 
+pub use crate::scene::{Scene, SceneError};
 pub use model::StandPlant;
 pub use mujoco::{MujocoError, MujocoPlant};
-pub use scene::{Scene, SceneError};
 pub use server::{PlantHandle, PlantOptions, PlantStatus};
 pub use truth::{
     EstimateError, EstimateErrorSummary, EstimatePairing, GroundTruth, TruthStats, TruthSummary,

@@ -590,9 +590,7 @@ mod tests {
             let t = p.truth().unwrap();
             assert!((0.045..0.075).contains(&t.height_m), "{name}: {t:?}");
             // Terrain ahead, where the scene says it is.
-            let ahead = p
-                .scene()
-                .ground_height_m(crate::plant::scene::START_GAP_M + 0.2);
+            let ahead = p.scene().ground_height_m(crate::scene::START_GAP_M + 0.2);
             assert!(name.starts_with("slope") || ahead > 0.02, "{name}: {ahead}");
         }
     }
@@ -613,7 +611,7 @@ mod tests {
             let mut x = -2.9;
             while x < 80.5 {
                 // Between treads the ground steps; a ray exactly there may hit either side.
-                let frac = ((x - crate::plant::scene::START_GAP_M) / 0.4).fract().abs();
+                let frac = ((x - crate::scene::START_GAP_M) / 0.4).fract().abs();
                 if (0.05..0.95).contains(&frac) {
                     let (geom, d) =
                         p.data
