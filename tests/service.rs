@@ -836,6 +836,9 @@ fn the_cpu_idle_latency_limit_is_held_while_the_service_runs() {
         .ok()?;
         Some(i32::from_ne_bytes(b))
     }
+    // The limit is the machine's: another suite running this test at the same time would
+    // hold it too.
+    let _alone = common::machine_lock("cpu_dma_latency", Duration::from_secs(120));
     let writable = std::fs::OpenOptions::new()
         .write(true)
         .open("/dev/cpu_dma_latency")

@@ -630,6 +630,27 @@ impl Drop for Running {
     }
 }
 
+/// A lock on a resource the whole machine shares (`/dev/cpu_dma_latency`, say), so that a
+/// test measuring it is alone on it even when two suites run at once: an exclusive `flock` on
+/// a file named after it in the temporary directory, asked for every 10 ms for at most
+/// `timeout`. Dropping the file releases it (and so does the kernel if the test dies).
+pub fn machine_lock(name: &str, timeout: Duration) -> std::fs::File {
+    use std::os::fd::AsRawFd;
+    let path = std::env::temp_dir().join(format!("himha-test-{name}.lock"));
+    let file = std::fs::File::create(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let deadline = Instant::now() + timeout;
+    // SAFETY: flock(2) on a descriptor we own.
+    while unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        assert!(
+            Instant::now() < deadline,
+            "{} held by another test for {timeout:?}",
+            path.display()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    file
+}
+
 /// Settings for a service whose test is about something other than the loop's timing (the
 /// link, the recorder), so that it holds on a machine two suites share:
 /// - the stand's full two seconds: the ramp counts loop ticks, while a starved plant drops the
