@@ -148,6 +148,10 @@ pub struct PolicyConfig {
     pub clip_actions: f32,
     /// The network's velocity output divided by this is m/s.
     pub est_vel_scale: f32,
+    /// The policy sees D = 1 while docking. False holds D at 0 in the observation: the robot
+    /// still docks (speed limits, lease, status) but does not level, as a policy without the
+    /// docking signal (HIMLoco) would walk: the baseline of the docking campaign.
+    pub docking_signal: bool,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -197,6 +201,10 @@ pub struct SafetyConfig {
     /// A gap between two ticks of the loop longer than this trips `stall` in the moving modes
     /// (unset: the silence timeout).
     pub stall_timeout_ms: Option<f32>,
+    /// A joint beyond `joints.velocity_limit_radps` trips `joint-velocity` once the overspeed
+    /// has lasted this long (0: on the first state). An impact back-drives a leg past its
+    /// motor's speed for a few milliseconds; a runaway or a failed encoder lasts longer.
+    pub joint_velocity_persist_ms: f32,
 }
 
 impl SafetyConfig {
@@ -534,6 +542,7 @@ impl Default for PolicyConfig {
             clip_obs: 100.0,
             clip_actions: 100.0,
             est_vel_scale: 2.0,
+            docking_signal: true,
         }
     }
 }
@@ -567,6 +576,7 @@ impl Default for SafetyConfig {
             dry_run: false,
             shutdown_damping_s: 1.0,
             stall_timeout_ms: None,
+            joint_velocity_persist_ms: 10.0,
         }
     }
 }
@@ -977,6 +987,12 @@ impl Config {
             s.power_trip_count as f64,
             1.0,
             10000.0,
+        );
+        p.range(
+            "safety.joint_velocity_persist_ms",
+            s.joint_velocity_persist_ms as f64,
+            0.0,
+            100.0,
         );
         p.range(
             "safety.shutdown_damping_s",

@@ -29,6 +29,12 @@ enum Answer {
     Standing,
     /// Standing, with one joint reporting this velocity.
     JointVelocity { joint: usize, dq_radps: f32 },
+    /// The same for the next `frames` states only (an impact), then `Standing`.
+    JointVelocityFor {
+        joint: usize,
+        dq_radps: f32,
+        frames: u32,
+    },
     /// A standing state with a broken CRC.
     BadCrc,
 }
@@ -86,10 +92,33 @@ impl FakeRobot {
                         continue;
                     };
                     tick += 1;
-                    let a = *answer.lock().unwrap();
+                    let a = {
+                        let mut next = answer.lock().unwrap();
+                        let a = *next;
+                        if let Answer::JointVelocityFor {
+                            joint,
+                            dq_radps,
+                            frames,
+                        } = a
+                        {
+                            *next = match frames {
+                                0 | 1 => Answer::Standing,
+                                n => Answer::JointVelocityFor {
+                                    joint,
+                                    dq_radps,
+                                    frames: n - 1,
+                                },
+                            };
+                        }
+                        a
+                    };
                     let mut st = standing_state(tick);
-                    if let Answer::JointVelocity { joint, dq_radps } = a {
-                        st.motors[joint].dq_radps = dq_radps;
+                    match a {
+                        Answer::JointVelocity { joint, dq_radps }
+                        | Answer::JointVelocityFor {
+                            joint, dq_radps, ..
+                        } => st.motors[joint].dq_radps = dq_radps,
+                        _ => {}
                     }
                     let mut frame = [0u8; LOWSTATE_LEN];
                     st.encode(&mut frame);
@@ -416,9 +445,11 @@ fn a_joint_velocity_beyond_its_limit_trips_and_an_implausible_one_is_refused() {
         (v["trip_value"].as_f64().unwrap() - 25.0).abs() < 1e-3,
         "{v}"
     );
+    // The overspeed must last safety.joint_velocity_persist_ms (10 ms, five periods) before
+    // it trips; damping follows within two commands of that.
     let (_, damp) = damping_after(&s, fast, t0);
     assert!(
-        damp <= 2,
+        damp <= 7,
         "damping {damp} commands after the first fast state"
     );
 
@@ -440,6 +471,50 @@ fn a_joint_velocity_beyond_its_limit_trips_and_an_implausible_one_is_refused() {
     assert!(
         damp <= 2,
         "damping {damp} commands after the first dq = 1e6"
+    );
+}
+
+#[test]
+fn one_state_beyond_the_speed_limit_an_impact_does_not_trip() {
+    let s = start("");
+    s.walk();
+    std::thread::sleep(Duration::from_millis(300));
+    // FL calf at 17 rad/s (its limit 15.89) in one state, as a foot strike back-drives it.
+    let spike = Answer::JointVelocityFor {
+        joint: 5,
+        dq_radps: 17.0,
+        frames: 1,
+    };
+    let t0 = Instant::now();
+    s.robot.set(spike);
+    let answered = || {
+        s.robot
+            .log()
+            .iter()
+            .any(|r| r.at >= t0 && r.answered == spike)
+    };
+    while !answered() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(3),
+            "the robot never answered the spike"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let sent = s.robot.commands();
+    while s.robot.commands() < sent + 50 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "the loop stopped sending"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let v = s.must_status();
+    assert_eq!(v["mode"], "Locomotion", "{v}");
+    assert_eq!(v["trip"], Value::Null, "{v}");
+    let log = s.robot.log();
+    assert!(
+        log[sent..].iter().all(|r| !is_damping(&r.cmd)),
+        "a damping command after one fast state"
     );
 }
 

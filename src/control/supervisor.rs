@@ -214,6 +214,10 @@ pub struct Supervisor {
     power_limit_w: f32,
     power_trip_count: u32,
     velocity_limit_radps: Sdk<f32>,
+    /// `safety.joint_velocity_persist_ms`, s.
+    overspeed_persist_s: f32,
+    /// How long some joint has been beyond its speed limit (None: none is).
+    overspeed_s: Option<f32>,
     stall_timeout_s: f32,
     /// What a motor command may ask for: `approve()` holds every proposal to these.
     limits: CommandLimits,
@@ -326,6 +330,8 @@ impl Supervisor {
             power_limit_w: s.power_limit_w,
             power_trip_count: s.power_trip_count,
             velocity_limit_radps: Sdk(j.velocity_limit_radps.sdk_array()),
+            overspeed_persist_s: s.joint_velocity_persist_ms / 1000.0,
+            overspeed_s: None,
             stall_timeout_s: s.stall_timeout_ms() / 1000.0,
             limits,
             estop_mask: button_mask(&s.estop_buttons).expect("validated at load"),
@@ -422,6 +428,7 @@ impl Supervisor {
         self.last_power_w = power;
         if scope == Scope::Idle {
             self.power_counter = 0;
+            self.overspeed_s = None;
             return;
         }
         if silence_s > self.silence_timeout_s {
@@ -454,7 +461,12 @@ impl Supervisor {
         }
         let fast =
             (0..NUM_JOINTS).find(|&i| st.motors[i].dq_radps.abs() > self.velocity_limit_radps.0[i]);
-        if let Some(i) = fast {
+        // The overspeed's duration, from the first state beyond the limit (a state repeated
+        // through a gap still says so: nothing has shown the joint slowed).
+        self.overspeed_s = fast.map(|_| self.overspeed_s.map_or(0.0, |t| t + watch.tick_gap_s));
+        if let (Some(i), Some(lasted)) = (fast, self.overspeed_s)
+            && lasted + 1e-6 >= self.overspeed_persist_s
+        {
             self.trip(trip(TripCause::JointVelocity, i, st.motors[i].dq_radps));
         }
         if watch.fresh {
@@ -716,8 +728,10 @@ mod tests {
                 TripCause::Stall,
             ),
         ];
+        let mut at_once = Config::default();
+        at_once.safety.joint_velocity_persist_ms = 0.0;
         for (st, watch, cause) in cases {
-            let mut s = Supervisor::new(&Config::default());
+            let mut s = Supervisor::new(&at_once);
             s.check(0, Scope::Idle, Some(&st), &watch, None);
             assert!(s.latched().is_none(), "{cause:?} in Passive");
             s.check(1, Scope::Ramp, Some(&st), &watch, None);
@@ -731,6 +745,39 @@ mod tests {
         };
         s.check(0, Scope::Policy, Some(&state(|_| {})), &almost, None);
         assert!(s.latched().is_none());
+    }
+
+    #[test]
+    fn a_joint_too_fast_trips_once_the_overspeed_has_lasted_its_time() {
+        // Default 10 ms: at 500 Hz the sixth state in a row beyond the limit trips.
+        let fast = state(|st| st.motors[2].dq_radps = 16.5);
+        let slow = state(|st| st.motors[2].dq_radps = 12.0);
+        let mut s = Supervisor::new(&Config::default());
+        for tick in 0..5 {
+            s.check(tick, Scope::Policy, Some(&fast), &fresh(), None);
+        }
+        assert!(s.latched().is_none(), "8 ms beyond the limit: an impact");
+        // Back under the limit: the next overspeed starts from zero.
+        s.check(5, Scope::Policy, Some(&slow), &fresh(), None);
+        for tick in 6..11 {
+            s.check(tick, Scope::Policy, Some(&fast), &fresh(), None);
+        }
+        assert!(s.latched().is_none());
+        s.check(11, Scope::Policy, Some(&fast), &fresh(), None);
+        let t = s.latched().expect("10 ms beyond the limit trips");
+        assert_eq!(
+            (t.cause, t.joint, t.value),
+            (TripCause::JointVelocity, 2, 16.5)
+        );
+        // A gap counts as time: the second state after a 20 ms gap trips at once.
+        let mut s = Supervisor::new(&Config::default());
+        s.check(0, Scope::Policy, Some(&fast), &fresh(), None);
+        let gap = Watch {
+            tick_gap_s: 0.012,
+            ..fresh()
+        };
+        s.check(1, Scope::Policy, Some(&fast), &gap, None);
+        assert_eq!(s.latched().map(|t| t.cause), Some(TripCause::JointVelocity));
     }
 
     #[test]
