@@ -203,6 +203,30 @@ fn docking_on_and_off_shows_in_status_and_in_the_policy_input() {
 }
 
 #[test]
+fn with_the_docking_signal_off_the_robot_docks_but_the_policy_sees_d_0() {
+    let s = start(Setup {
+        extra_policy: "docking_signal = false",
+        ..Setup::default()
+    });
+    s.walk();
+    s.ok(&["dock", "on", "--lease", "30"]);
+    s.wait("Docking with D = 0", Duration::from_secs(3), |s| {
+        let v = s.must_status();
+        v["mode"] == "Docking" && v["docking"] == 1 && v["lease_valid"] == true
+    });
+    s.wait("policy steps while docking", Duration::from_secs(3), |s| {
+        s.must_status()["policy_steps"].as_u64().unwrap() > 10
+    });
+    // Several reads: D stays 0 in the network's input every step, not only at the switch.
+    for _ in 0..5 {
+        let v = s.must_status();
+        assert_eq!(v["mode"], "Docking", "{v}");
+        assert_eq!(v["obs_docking_signal"], 0.0, "{v}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
 fn an_expired_docking_lease_holds_the_posture_at_zero_velocity() {
     let s = start(Setup::default());
     s.walk();

@@ -76,6 +76,9 @@ pub fn sim(
                 cfg.plant.physics == PlantPhysics::Mujoco && cfg.link.enabled,
                 "--uav needs the MuJoCo plant and the link"
             );
+            if uav_args.hold_d0 {
+                cfg.policy.docking_signal = false;
+            }
             if over.zenoh_listen.is_empty() {
                 cfg.link.listen = vec![crate::cli::uav::free_loopback_endpoint()?];
             }

@@ -170,6 +170,10 @@ pub struct SimUavArgs {
     /// The UAV predicts the plate without himha's velocity.
     #[arg(long)]
     pub no_velocity_feed: bool,
+    /// The robot docks but its policy sees D = 0 (policy.docking_signal = false): no
+    /// levelling, the HIM-like baseline of the paper's comparison.
+    #[arg(long)]
+    pub hold_d0: bool,
 }
 
 /// A small deterministic draw for the start (SplitMix64, as the plant's noise).
@@ -432,12 +436,15 @@ pub fn section(
         "controller": a.uav.map(|c| c.law().name()),
         "seed": a.seed,
         "velocity_feed": !a.no_velocity_feed,
+        "docking_signal": !a.hold_d0,
         "start": {"x_m": start.x_m, "y_m": start.y_m, "yaw_deg": start.yaw_rad.to_degrees()},
         "landed": verdict == Verdict::Landed,
         "outcome": outcome,
         "why": judge.crashed.clone().or(judge.missed.clone()),
         "client_outcome": client.map(|c| c.outcome.clone()),
         "takeoff_s": takeoff.map(|t| (t as f64 - sim_start_utc_ns as f64) * 1e-9),
+        // The client's clock of the take-off (UTC ns), to place the phases on a recording.
+        "takeoff_utc_ns": takeoff,
         "phase_start_s": phase_start,
         "aborts": aborts,
         "touchdown_s": judge.touchdown_utc_ns.and_then(since_takeoff),

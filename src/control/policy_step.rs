@@ -31,6 +31,8 @@ pub struct PolicyRunner<E> {
     raw_actions: [f32; 12],
     raw_vel: [f32; 3],
     out: PolicyStepOut,
+    /// `policy.docking_signal`: false holds D at 0.
+    docking_signal: bool,
 }
 
 impl<E: PolicyEngine> PolicyRunner<E> {
@@ -57,6 +59,7 @@ impl<E: PolicyEngine> PolicyRunner<E> {
                 ..PolicyStepOut::default()
             },
             contract,
+            docking_signal: cfg.policy.docking_signal,
         }
     }
 
@@ -82,14 +85,17 @@ impl<E: PolicyEngine> PolicyRunner<E> {
         &self.out
     }
 
-    /// Runs one step. On error nothing of the previous result changes.
+    /// Runs one step (`docking`: the robot docks; D is 1 unless `policy.docking_signal` is
+    /// off). On error nothing of the previous result changes.
     pub fn step(
         &mut self,
         input: &ObsInput,
         command: [f32; 3],
         docking: bool,
     ) -> Result<&PolicyStepOut, InferError> {
-        let history = self.obs.push(input, command, docking);
+        let history = self
+            .obs
+            .push(input, command, docking && self.docking_signal);
         self.engine
             .infer(history, &mut self.raw_actions, &mut self.raw_vel)?;
         if !self
