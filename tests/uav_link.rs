@@ -1163,7 +1163,17 @@ fn only_the_paired_uav_may_request_docking_over_mutual_tls() {
         assert!(Instant::now() < t, "no IMU for the paired UAV");
         std::thread::sleep(Duration::from_millis(10));
     }
-    assert!(monitor.imu.count() > 0, "the monitor may read the IMU");
+    // The monitor has been connected for seconds, so its IMU is no wait; if it has none, the
+    // link's access control says why (its decisions on the monitor's session).
+    if monitor.imu.count() == 0 {
+        let monitor_zid = monitor.session.zid().to_string();
+        panic!(
+            "the monitor may read the IMU but received none ({} status messages); the access \
+             control's lines on it: {:#?}",
+            monitor.status.count(),
+            logged(&[&monitor_zid])
+        );
+    }
     let sent = refresher.stop(STOP_TIMEOUT);
     uav.request(cdr::encode_bool(false));
     obs.wait("Locomotion", Duration::from_secs(2), |s| {
@@ -1389,10 +1399,15 @@ fn the_uav_tool_checks_the_safety_period_itself() {
     );
     assert_eq!(s.imu.seq_gaps, 0);
     assert!(s.imu.age_quantile_ms(0.99).unwrap() < 100.0);
+    // The window is the messages' stamps (the robot's receive times), and a message reaches
+    // the tool up to its age after its stamp: the first one in may be stamped before the tool
+    // started, by at most the oldest age seen.
     let first = s.first_ready_s.expect("ready at some point");
+    let oldest_s = s.imu.age_quantile_ms(1.0).unwrap() / 1e3;
     assert!(
-        first >= cfg.link.calm_window_s as f64,
-        "ready after {first} s"
+        first >= cfg.link.calm_window_s as f64 - oldest_s,
+        "ready after {first} s (window {} s, oldest message {oldest_s} s)",
+        cfg.link.calm_window_s
     );
     assert!(s.ready && s.robot_ready_seen);
     assert!(s.metric.unwrap() < 0.05, "{:?}", s.metric);
