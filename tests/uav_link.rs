@@ -1346,11 +1346,16 @@ fn a_uav_without_a_valid_certificate_or_at_the_wrong_name_never_connects() {
     );
     let s = connect_once(&impostor_ep, &unchecked)
         .unwrap_or_else(|e| panic!("uav1 without the name check: {e}"));
-    assert_eq!(
-        s.info().peers_zid().wait().count(),
-        1,
-        "the unchecked UAV has a peer"
-    );
+    // The handshake went through (open did not fail); the peer's entry in the session's list
+    // can come a moment after open returns (seen once in CI: none at once).
+    let t0 = Instant::now();
+    while s.info().peers_zid().wait().count() != 1 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(3),
+            "the unchecked UAV has no peer 3 s after its session opened"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
     close_session(s, "the unchecked session to close");
     close_session(impostor, "the impostor's session to close");
 
