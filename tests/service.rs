@@ -266,7 +266,13 @@ fn trip_test(
     let s = start(setup);
     s.walk();
     std::thread::sleep(Duration::from_millis(300));
-    assert!(!is_damping(&s.plant.status().last_cmd.unwrap()));
+    // Walking before the fault: if not, what stopped it (a load-induced trip, say) is the news.
+    if is_damping(&s.plant.status().last_cmd.unwrap()) {
+        panic!(
+            "{cause}: damping before the fault was injected; status {}",
+            s.status().map_or("none".into(), |v| v.to_string())
+        );
+    }
     let t0 = Instant::now();
     inject(&s);
     let t = t0.elapsed() + s.time_to_damping(Duration::from_secs(3));
