@@ -21,18 +21,6 @@ from conftest import REPO_ROOT
 PER_TICK = ["/himha/imu", "/himha/joint_states", "/himha/joint_commands", "/himha/state"]
 
 
-@pytest.fixture(scope="module")
-def himha():
-    """The built binary (cargo builds it if needed; a no-op when it is up to date)."""
-    subprocess.run(
-        ["cargo", "build", "--quiet", "--bin", "himha"],
-        cwd=REPO_ROOT,
-        check=True,
-        timeout=1800,
-    )
-    return REPO_ROOT / "target" / "debug" / "himha"
-
-
 def sim_config(tmp_path: Path) -> Path:
     """The sim configuration on free ports, with a silence timeout for shared CI cores."""
     cfg = tmp_path / "sim.toml"

@@ -108,11 +108,9 @@ def write_docking_recording(path, uav_heights):
         w.finish()
 
 
-def test_a_docking_run_draws_the_uav_where_it_was(tmp_path, offscreen_gl):
-    subprocess.run(["cargo", "build", "--quiet", "--bin", "himha"], cwd=ROOT, check=True,
-                   timeout=1800)
+def test_a_docking_run_draws_the_uav_where_it_was(tmp_path, offscreen_gl, himha):
     scene = tmp_path / "flat_uav.xml"
-    made = subprocess.run([str(ROOT / "target" / "debug" / "himha"), "scene", "flat", "--uav",
+    made = subprocess.run([str(himha), "scene", "flat", "--uav",
                            "0,0", "--out", str(scene)], capture_output=True, text=True,
                           timeout=RUN_TIMEOUT_S)
     assert made.returncode == 0, made.stderr

@@ -2,7 +2,6 @@
 --uav` (the debug binary), recorded once and not run again."""
 
 import json
-import subprocess
 import sys
 
 import pytest
@@ -62,13 +61,6 @@ def test_the_config_keeps_sim_toml_on_free_ports_with_absolute_paths(tmp_path):
     assert "18007" not in cfg and "18080" not in cfg
     assert f'"{REPO_ROOT / "policies" / "himha_aliengo.onnx"}"' in cfg
     assert '"../' not in cfg.replace('"../recordings"', "")
-
-
-@pytest.fixture(scope="module")
-def himha():
-    subprocess.run(["cargo", "build", "--quiet", "--bin", "himha"], cwd=REPO_ROOT, check=True,
-                   timeout=1800)
-    return REPO_ROOT / "target" / "debug" / "himha"
 
 
 def test_a_trial_runs_through_himha_sim_once_and_is_kept(himha, tmp_path):
