@@ -56,6 +56,8 @@ pub fn run_json(
                 ps.physics_ns as f64 / ps.physics_steps as f64 / 1e3
             } else { 0.0 },
             "sim_time_s": ps.time_s,
+            "pauses": ps.pauses,
+            "paused_s": ps.paused_s,
         },
         "loop": {
             "rate_hz": 1e6 / s.nominal_period_us,

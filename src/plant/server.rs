@@ -26,8 +26,12 @@ use crate::robot::wire::{
     LOWSTATE_LEN, LowCmd, LowState, MODE_SERVO, NUM_JOINTS, OLD_FIRMWARE_STATE_LEN, Remote,
 };
 
-/// Longest stretch of physics the plant catches up in one go (after a stall).
-const MAX_CATCH_UP_S: f64 = 0.05;
+/// Longest stretch of physics the plant catches up in one go (five control ticks). A longer
+/// stall of the plant's own thread means the machine held every process back: the world
+/// pauses instead, because replaying it would run that much physics on one stale command (a
+/// host-PD torque held with no feedback). A stall of the service alone is simulated as it
+/// happens: the plant keeps time while the service is late.
+const MAX_CATCH_UP_S: f64 = 0.01;
 
 /// What the plant has seen and done, for tests and the `sim` summary.
 #[derive(Debug, Clone, Default)]
@@ -55,6 +59,10 @@ pub struct PlantStatus {
     /// Physics steps taken, and the wall time they took (ns).
     pub physics_steps: u64,
     pub physics_ns: u64,
+    /// Stalls of the plant's thread longer than it catches up, and the wall time the world
+    /// was paused for them (s).
+    pub pauses: u64,
+    pub paused_s: f64,
 }
 
 /// How a plant thread runs besides its physics.
@@ -82,6 +90,7 @@ pub struct UavOptions {
     pub seed: u64,
 }
 
+#[derive(Default)]
 struct Shared {
     stop: AtomicBool,
     uav: Mutex<UavJudge>,
@@ -131,13 +140,7 @@ impl PlantHandle {
         let socket = UdpSocket::bind(bind)?;
         socket.set_read_timeout(Some(Duration::from_micros(500)))?;
         let addr = socket.local_addr()?;
-        let shared = Arc::new(Shared {
-            stop: AtomicBool::new(false),
-            uav: Mutex::new(UavJudge::default()),
-            control: Mutex::new(Control::default()),
-            status: Mutex::new(PlantStatus::default()),
-            stats: Mutex::new(TruthStats::default()),
-        });
+        let shared = Arc::new(Shared::default());
         let describe = plant.describe();
         let mut runner = Runner::new(plant, cfg, socket, Arc::clone(&shared));
         if let Some(u) = &uav {
@@ -448,6 +451,8 @@ impl<P: Plant> Runner<P> {
         let behind = now.duration_since(self.sim_until).as_secs_f64();
         if behind > MAX_CATCH_UP_S {
             self.sim_until = now - Duration::from_secs_f64(MAX_CATCH_UP_S);
+            self.status.pauses += 1;
+            self.status.paused_s += behind - MAX_CATCH_UP_S;
         }
         let dt = Duration::from_secs_f64(self.dt_s);
         let started = Instant::now();
@@ -697,5 +702,46 @@ fn uav_truth_msg(t: &UavTruth, seq: u64, utc_ns: u64) -> crate::ipc::types::UavT
         plate_pos_m: t.plate_pos_m,
         plate_quat_wxyz: f32s4(t.plate_quat_wxyz),
         plate_vel_mps: f32s3(t.plate_vel_mps),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn runner() -> Runner<StandPlantAt> {
+        let cfg = PlantConfig::default();
+        let plant = StandPlantAt {
+            plant: StandPlant::new(&cfg),
+            dt_s: 1.0 / cfg.physics_rate_hz,
+        };
+        let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut r = Runner::new(plant, &cfg, socket, Arc::new(Shared::default()));
+        r.dt_s = r.plant.dt_s();
+        r
+    }
+
+    #[test]
+    fn a_stall_of_the_plant_pauses_the_world_instead_of_replaying_it() {
+        let mut r = runner();
+        let t0 = r.sim_until;
+        // 100 ms behind: only the last 10 ms are simulated, the rest is a pause.
+        r.advance_to(t0 + Duration::from_millis(100), None, None);
+        let sim_s = r.plant.time_s();
+        assert!((0.009..=0.0101).contains(&sim_s), "simulated {sim_s} s");
+        assert_eq!(r.status.pauses, 1);
+        assert!(
+            (r.status.paused_s - 0.09).abs() < 1e-6,
+            "{}",
+            r.status.paused_s
+        );
+        // Running late by less than the cap is caught up in full, without a pause.
+        r.advance_to(t0 + Duration::from_millis(105), None, None);
+        let caught_up_s = r.plant.time_s() - sim_s;
+        assert!(
+            (0.004..=0.0051).contains(&caught_up_s),
+            "caught up {caught_up_s} s"
+        );
+        assert_eq!(r.status.pauses, 1);
     }
 }
