@@ -77,8 +77,18 @@ fn nftsmc_bf_lands_on_the_walking_robot_on_flat_ground() {
     // On the plate, slowly, near its centre.
     let off = u["touchdown_offset_m"].as_array().unwrap();
     assert!(off.iter().all(|x| x.as_f64().unwrap().abs() < 0.1), "{u:#}");
-    let vz = u["touchdown_rel_vel_mps"][2].as_f64().unwrap();
-    assert!((-0.5..0.0).contains(&vz), "{u:#}");
+    // Slowly: the relative speed at first contact within the judge's bound. Its vertical part
+    // may be either sign: on a trotting robot the plate bobs, and a UAV settling at a few cm/s
+    // is met by a plate that is rising or dropping away.
+    let rel: Vec<f64> = u["touchdown_rel_vel_mps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let speed = rel.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let bound = u["touchdown_speed_bound_mps"].as_f64().unwrap();
+    assert!(speed <= bound && bound <= 0.5, "{speed} m/s: {u:#}");
     // The UAV flew on what the link carried, and asked for docking over it.
     for k in ["imu_received", "velocity_received", "requests_sent"] {
         assert!(u["link"][k].as_u64().unwrap() > 10, "{k}: {u:#}");
