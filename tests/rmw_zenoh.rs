@@ -448,7 +448,9 @@ fn graph(s: &zenoh::Session) -> Vec<String> {
     }
 }
 
-/// All `@ros2_lv/<domain>/**` tokens the session can see now.
+/// All `@ros2_lv/<domain>/**` tokens the session can see now, each once: a liveliness query
+/// can answer the same token twice (seen once in CI: three of the five), and a graph cache,
+/// rmw_zenoh's too, keys the graph by the token's key.
 fn tokens(s: &zenoh::Session) -> Vec<String> {
     let found = Arc::new(Mutex::new(Vec::new()));
     let f = Arc::clone(&found);
@@ -468,7 +470,10 @@ fn tokens(s: &zenoh::Session) -> Vec<String> {
             }
         }
     });
-    found.lock().map(|v| v.clone()).unwrap()
+    let mut keys = found.lock().map(|v| v.clone()).unwrap();
+    keys.sort();
+    keys.dedup();
+    keys
 }
 
 /// The docking status (a std_msgs/String: CDR header, u32 length with NUL, text, NUL) as JSON.
