@@ -1,10 +1,10 @@
 """The docking campaign: seeded `himha sim --uav` trials over scenes x controllers x quadruped,
 one JSON per trial, a table and a bar figure (the paper's simulation experiment, ours).
 
-    python3 tools/uav_campaign.py --out runs/campaign [--himha target/release/himha]
+    python3 tools/uav_campaign.py --out docs/campaign [--himha target/release/himha]
         [--scenes flat,slope:10,stairs:12] [--controllers pid,nftsmc-bf]
         [--quadruped him-ha,d0] [--trials 20] [--ablation-scene flat] [--duration 35]
-    python3 tools/uav_campaign.py --out runs/campaign --report-only
+    python3 tools/uav_campaign.py --out docs/campaign --report-only
 
 A cell is (scene, controller, quadruped). `him-ha`: the robot honours D (it levels while
 docking); `d0`: it docks (slows, holds the lease) but its policy sees D = 0
@@ -128,6 +128,8 @@ def trial_from_summary(s: dict) -> dict:
         "link": u.get("link"),
         "robot_trips": [t.get("cause") for t in s.get("trips") or []],
         "robot_falls": truth.get("falls"),
+        # Wall time the plant paused its world for stalls of the machine (0 on a quiet one).
+        "plant_paused_s": (s.get("plant") or {}).get("paused_s"),
     }
 
 
