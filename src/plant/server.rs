@@ -382,12 +382,12 @@ impl<P: Plant> Runner<P> {
         let now = Instant::now();
         Runner {
             uav: None,
+            dt_s: plant.dt_s(),
             plant,
             socket,
             shared,
             faults: cfg.faults.clone(),
             remote: Remote::default(),
-            dt_s: 0.0,
             rng: Rng::new(cfg.seed.wrapping_add(17)),
             start: now,
             sim_until: now,
@@ -406,7 +406,6 @@ impl<P: Plant> Runner<P> {
     }
 
     fn run(&mut self, truth: Option<&TruthOut>, mut uav_io: Option<UavIo>) {
-        self.dt_s = self.plant.dt_s();
         let mut buf = [0u8; 2048];
         let mut last_publish = Instant::now();
         while !self.shared.stop.load(Ordering::Relaxed) {
@@ -716,9 +715,7 @@ mod tests {
             dt_s: 1.0 / cfg.physics_rate_hz,
         };
         let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-        let mut r = Runner::new(plant, &cfg, socket, Arc::new(Shared::default()));
-        r.dt_s = r.plant.dt_s();
-        r
+        Runner::new(plant, &cfg, socket, Arc::new(Shared::default()))
     }
 
     #[test]
