@@ -80,13 +80,13 @@ fn nftsmc_bf_lands_on_the_walking_robot_on_flat_ground() {
     // Slowly: the relative speed at first contact within the judge's bound. Its vertical part
     // may be either sign: on a trotting robot the plate bobs, and a UAV settling at a few cm/s
     // is met by a plate that is rising or dropping away.
-    let rel: Vec<f64> = u["touchdown_rel_vel_mps"]
+    let speed = u["touchdown_rel_vel_mps"]
         .as_array()
         .unwrap()
         .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
-    let speed = rel.iter().map(|x| x * x).sum::<f64>().sqrt();
+        .map(|x| x.as_f64().unwrap().powi(2))
+        .sum::<f64>()
+        .sqrt();
     let bound = u["touchdown_speed_bound_mps"].as_f64().unwrap();
     assert!(speed <= bound && bound <= 0.5, "{speed} m/s: {u:#}");
     // The UAV flew on what the link carried, and asked for docking over it.
