@@ -83,6 +83,10 @@ class EnvConfig:
     # proportional yaw command (legged_gym's heading mode), vx from 0.3 m/s up with D = 0 and
     # 0.1 m/s up to the docking limit with D = 1, so that the promotion distance can be met
     terrain_cmd_prob: float = 0.0
+    # the same for an episode placed on a slope flank: it walks up, down or across the incline
+    # along one heading at its D's speeds, instead of the random commands (a docking episode that
+    # may stand still learns that a level trunk is cheapest when standing)
+    flank_cmd_prob: float = 0.0
     heading_gain: float = 0.5
     # a docking episode moves up only if mean |g_xy|^2 from 1 s after each request stays below this
     dock_level_tilt: float = 0.0025
@@ -354,7 +358,8 @@ class AliengoEnv:
             cx[flat] -= self.episode_level(ids[flat]) * T.TILE
             self.on_flat[ids[flat]] = True
             tile = ~self.on_flank[ids] & ~flat
-            self.heading_mode[ids] = tile & (self.rng.random(n) < c.terrain_cmd_prob)
+            p_heading = np.where(self.on_flank[ids], c.flank_cmd_prob, np.where(tile, c.terrain_cmd_prob, 0.0))
+            self.heading_mode[ids] = self.rng.random(n) < p_heading
             self.heading[ids] = yaw
         self.origin[ids] = np.stack([cx, cy], 1)
         qpos = np.tile(self._key_qpos, (n, 1))

@@ -498,6 +498,28 @@ def test_terrain_commands_walk_forward_along_one_heading():
     assert not off.heading_mode.any()
 
 
+def test_flank_commands_walk_the_incline_along_one_heading():
+    """flank_cmd_prob 1: every episode placed on a slope flank walks forward along one heading,
+    a docking one at 0.1-0.3 m/s (it is not left to stand still while it levels)."""
+    env = _curriculum_env(64, flank_cmd_prob=1.0, stand_prob=1.0, dock_episode_prob=0.5,
+                          dock_episode_prob_early=0.5, dock_start_prob=1.0, dock_slope_prob=1.0,
+                          slope_walk_prob=1.0)
+    env.cmd_progress = 1.0
+    env.reset_idx(np.arange(64))
+    assert env.on_flank.all()
+    assert env.heading_mode.all()
+    d1 = env.docking > 0.5
+    assert d1.sum() > 10 and (~d1).sum() > 10
+    assert (env.commands[d1, 0] >= 0.1).all() and (env.commands[d1, 0] <= 0.3).all()
+    assert (env.commands[~d1, 0] >= 0.3).all()
+    assert (env.commands[:, 1] == 0).all()
+    # without it, flank episodes keep the random commands (here all zero: stand_prob 1)
+    off = _curriculum_env(64, stand_prob=1.0, dock_slope_prob=1.0, slope_walk_prob=1.0)
+    off.reset_idx(np.arange(64))
+    assert off.on_flank.all() and not off.heading_mode.any()
+    assert (off.commands == 0).all()
+
+
 def test_flat_share_starts_on_the_flat_row_and_leaves_levels_alone():
     env = _curriculum_env(16, flat_prob=1.0)
     env.whole[:] = True
