@@ -29,6 +29,10 @@ class RewardWeights:
     action_rate: float = -0.01
     smoothness: float = -0.01
     foot_clearance: float = -0.01
+    # per foot in the air while moving: (h - swing_height_m)^2, h its height above the terrain
+    # under it. The body-frame clearance term above is too weak to lift a foot over a riser: the
+    # swing of himha4/himha5 peaks at 9-10 cm, where their stairs stop (8.8 cm)
+    feet_swing_height: float = 0.0
     collision: float = -1.0
     dof_pos_limits: float = -10.0
     feet_air_time: float = 1.0
@@ -93,6 +97,7 @@ class EnvConfig:
     base_height_target: float = 0.34
     tracking_sigma: float = 0.15     # HIMLoco 0.25; tighter against the speed undershoot seen at 0.25
     air_time_target: float = 0.25
+    swing_height_m: float = 0.13     # the foot site above the terrain under it (1.3 cm in stance)
     noise_level: float = 1.0
     max_delay_steps: int = 3
     push_interval_s: float = 16.0
@@ -634,6 +639,12 @@ class AliengoEnv:
         fv_xy = np.linalg.norm(q["foot_vel"][..., :2], axis=-1)
         t["foot_clearance"] = w.foot_clearance * np.sum((rel_b[..., 2] + 0.20) ** 2 * np.sqrt(fv_xy), 1)
         t["collision"] = w.collision * q["leg_contact"]
+        if w.feet_swing_height:
+            fp = q["foot_pos"]
+            lift = fp[..., 2] - self.hmap.height_at(fp[..., 0], fp[..., 1])
+            err = (lift - c.swing_height_m) ** 2 * ~q["contact"]
+            moving_now = (np.linalg.norm(cmd[:, :2], axis=1) > 0.05) | (np.abs(cmd[:, 2]) > 0.1)
+            t["feet_swing_height"] = w.feet_swing_height * np.sum(err, 1) * moving_now
         qj = q["q"]
         t["dof_pos_limits"] = w.dof_pos_limits * np.sum(
             np.clip(self.soft_lo - qj, 0, None) + np.clip(qj - self.soft_hi, 0, None), 1)

@@ -306,9 +306,9 @@ class Runner:
 # weights (EnvConfig.rewards); an option left out (None) keeps the dataclass's default.
 ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max_level", "dock_start_prob",
                "slope_walk_prob", "stand_prob", "flat_prob", "terrain_cmd_prob", "flank_cmd_prob",
-               "dock_level_tilt", "stairs_m", "slope_deg", "rough_m", "columns")
+               "dock_level_tilt", "swing_height_m", "stairs_m", "slope_deg", "rough_m", "columns")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel",
-                  "dock_track")
+                  "dock_track", "feet_swing_height")
 
 
 PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m")
@@ -375,6 +375,10 @@ def parser() -> argparse.ArgumentParser:
                     help="weight of the penalty on base speed at a zero command, either D (negative)")
     ap.add_argument("--dock-track", type=float, default=None,
                     help="weight of the D = 1 penalty on the horizontal speed error, linear (negative)")
+    ap.add_argument("--feet-swing-height", type=float, default=None,
+                    help="weight of the penalty on a swinging foot's height error above the terrain (negative)")
+    ap.add_argument("--swing-height-m", type=float, default=None,
+                    help="the swinging foot's target height above the terrain under it (m)")
     ap.add_argument("--stand-prob", type=float, default=None, help="share of zero commands")
     ap.add_argument("--columns", nargs="+", choices=T.KINDS, default=None,
                     help="terrain type of each curriculum column (default: HIMLoco's proportions)")

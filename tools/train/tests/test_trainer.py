@@ -321,6 +321,29 @@ def test_docking_pays_for_its_speed_error_linearly():
     assert np.allclose(terms["dock_track"], [-0.2 * env.dt, 0.0, 0.0])
 
 
+def test_a_swinging_foot_pays_for_its_height_error_above_the_terrain_under_it():
+    """A foot in the air at the target height above the ground under it pays nothing, one lower
+    pays its squared shortfall, over a step as on flat ground; feet in contact and robots without
+    a command pay nothing."""
+    cfg = EnvConfig(num_envs=3, num_models=1, terrain="custom", randomise=False, default_start_prob=1.0)
+    cfg.rewards.feet_swing_height = -10.0
+    hmap = T.fig5_terrain("stairs")
+    env = AliengoEnv(cfg, seed=0, nthread=1, hmap=hmap, spawn_xy=(0.0, 0.0), spawn_yaw=0.0)
+    q = env._quantities()
+    feet = np.zeros((3, 4, 3))
+    feet[:, :, 0] = 0.3                        # on the flat before the steps
+    ground = float(env.hmap.height_at(np.array([2.6]), np.array([0.0]))[0])
+    assert ground > 0.05                       # x = 2.6 m is on a step
+    feet[0, 0] = [2.6, 0.0, ground + 0.13]     # env 0: FR swings at the target above the step
+    feet[1, 0] = [2.6, 0.0, ground + 0.03]     # env 1: FR swings 10 cm short of it
+    feet[2, 0] = [0.3, 0.0, 0.03]              # env 2: the same shortfall, but no command
+    contact = np.ones((3, 4), bool)
+    contact[:, 0] = False
+    env.commands[:] = [[0.5, 0, 0], [0.5, 0, 0], [0, 0, 0]]
+    terms = env._rewards(dict(q, foot_pos=feet, contact=contact))[1]
+    np.testing.assert_allclose(terms["feet_swing_height"], [0.0, -10.0 * 0.1 ** 2 * env.dt, 0.0], atol=1e-9)
+
+
 def test_tilt_weight_ramps_up_over_the_first_second_of_docking():
     """Right after D = 1 a tilted trunk costs what it does with D = 0, half-way through the ramp
     the mean of both weights, after it the full D = 1 weight; the ramp restarts with each request."""
