@@ -35,6 +35,10 @@ class RewardWeights:
     feet_swing_height: float = 0.0
     collision: float = -1.0
     dof_pos_limits: float = -10.0
+    # per joint, rad/s beyond dof_vel_soft x the deployment's speed limit, at the fastest of the
+    # policy step's physics steps: on a riser's impact the calves pass 15.89 rad/s, and the
+    # deployment trips there (a stairs run through `himha sim` ends in damping, not in a fall)
+    dof_vel_limits: float = 0.0
     feet_air_time: float = 1.0
     diagonal_sync: float = 0.6
     feet_slip: float = -1.0         # sum over feet in contact of |v_foot_xy|^2: no dragging
@@ -98,6 +102,11 @@ class EnvConfig:
     tracking_sigma: float = 0.15     # HIMLoco 0.25; tighter against the speed undershoot seen at 0.25
     air_time_target: float = 0.25
     swing_height_m: float = 0.13     # the foot site above the terrain under it (1.3 cm in stance)
+    dof_vel_soft: float = 0.9
+    # end the episode as a fall when a joint stays beyond its speed limit for trip_persist_steps
+    # physics steps in a row (the deployment's supervisor: joint_velocity_persist_ms 10 = 2 steps)
+    trip_joint_speed: bool = False
+    trip_persist_steps: int = 2
     noise_level: float = 1.0
     max_delay_steps: int = 3
     push_interval_s: float = 16.0
@@ -215,6 +224,7 @@ class AliengoEnv:
         self.contact_ema = np.full((E, 4), 0.5)
         self.stance_time = np.zeros((E, 4))
         self.dq_prev = np.zeros((E, 12))
+        self.dq_over_run = np.zeros((E, 12), dtype=np.int64)   # physics steps in a row beyond the limit
         self.force = np.zeros((E, 3))
         self.push_timer = np.zeros(E)
         self.level = np.zeros(E, dtype=np.int64)
@@ -398,6 +408,7 @@ class AliengoEnv:
         self.contact_ema[ids] = 0.5
         self.stance_time[ids] = 0.0
         self.dq_prev[ids] = qvel[:, 6:]
+        self.dq_over_run[ids] = 0
         self.force[ids] = 0.0
         self.push_timer[ids] = self.rng.uniform(0.3, 1.0, n) * c.push_interval_s
         self.whole[ids] = True
@@ -533,6 +544,9 @@ class AliengoEnv:
         for k, v in terms.items():
             self.ep_sums.setdefault(k, np.zeros(E))
             self.ep_sums[k] += v
+        if c.trip_joint_speed:   # logged per second of episode, like the reward terms
+            self.ep_sums.setdefault("speed_trip", np.zeros(E))
+            self.ep_sums["speed_trip"] += self.speed_trips
         # D schedule and docking statistics
         d1 = self.docking > 0.5
         self.since_dock_on = np.where(d1, self.since_dock_on + self.dt, 0.0)
@@ -582,6 +596,9 @@ class AliengoEnv:
         out["omega_b"] = qvel[:, 3:6]
         out["q"] = qpos[:, 7:]
         out["dq"] = qvel[:, 6:]
+        dq_sub = np.abs(self.out_state[:, :, 26:38])                  # envs, physics steps, joints
+        out["dq_peak"] = dq_sub.max(1)
+        out["dq_over"] = dq_sub > M.DQ_LIMITS_SDK
         touch0 = lay.adr["FR_touch"]
         out["contact"] = (self.out_sens[:, :, touch0:touch0 + 4] > 1.0).any(1)  # SDK leg order
         fp0 = lay.adr["FR_foot_pos"]
@@ -648,6 +665,9 @@ class AliengoEnv:
         qj = q["q"]
         t["dof_pos_limits"] = w.dof_pos_limits * np.sum(
             np.clip(self.soft_lo - qj, 0, None) + np.clip(qj - self.soft_hi, 0, None), 1)
+        if w.dof_vel_limits:
+            over = np.clip(q["dq_peak"] - c.dof_vel_soft * M.DQ_LIMITS_SDK, 0.0, None)
+            t["dof_vel_limits"] = w.dof_vel_limits * np.sum(over, 1)
         contact = q["contact"]
         filt = contact | self.last_contact
         first = (self.air_time > 0) & filt
@@ -693,9 +713,23 @@ class AliengoEnv:
         py = q["qpos"][:, None, 1] + sy[:, None] * self.hpts[None, :, 0] + cy[:, None] * self.hpts[None, :, 1]
         return px, py
 
+    def _speed_trips(self, q):
+        """Joints beyond their speed limit for trip_persist_steps physics steps in a row (E,)."""
+        run = self.dq_over_run
+        longest = np.zeros_like(run)
+        for k in range(q["dq_over"].shape[1]):
+            run = np.where(q["dq_over"][:, k], run + 1, 0)
+            longest = np.maximum(longest, run)
+        self.dq_over_run = run
+        return (longest >= self.cfg.trip_persist_steps).any(1)
+
     def _terminations(self, q):
         timeout = self.ep_len >= self.max_ep
         fell = q["trunk_contact"] | (q["grav"][:, 2] > -0.5) | (self._height < 0.12)
+        if self.cfg.trip_joint_speed:
+            trip = self._speed_trips(q)
+            self.speed_trips = trip
+            fell = fell | trip
         return fell | timeout, timeout & ~fell
 
     def _log_episodes(self, ids):

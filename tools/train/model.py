@@ -61,6 +61,16 @@ def _joint_limits_sdk():
 Q_LIMITS_SDK, TARGET_LIMITS_SDK = _joint_limits_sdk()
 
 
+def _velocity_limits_sdk():
+    """Joint speed limits (rad/s, SDK order), where the deployment's supervisor trips
+    (config/aliengo.toml velocity_limit_radps, held joint_velocity_persist_ms)."""
+    v = tomllib.loads(CONFIG_PATH.read_text())["joints"]["velocity_limit_radps"]
+    return np.array([v["hip"], v["thigh"], v["calf"]] * 4)
+
+
+DQ_LIMITS_SDK = _velocity_limits_sdk()
+
+
 @dataclass
 class SensorLayout:
     """Offsets of each sensor in sensordata."""

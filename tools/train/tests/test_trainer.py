@@ -344,6 +344,55 @@ def test_a_swinging_foot_pays_for_its_height_error_above_the_terrain_under_it():
     np.testing.assert_allclose(terms["feet_swing_height"], [0.0, -10.0 * 0.1 ** 2 * env.dt, 0.0], atol=1e-9)
 
 
+def test_joint_speed_beyond_the_deployments_limit_is_paid_for_at_its_fastest_physics_step():
+    """The calf's limit is 15.89 rad/s (config/aliengo.toml): 0.9 of it is free; the excess of
+    the fastest of the 4 physics steps is paid, per joint and either sign."""
+    cfg = EnvConfig(num_envs=2, num_models=1, terrain="flat", randomise=False, default_start_prob=1.0)
+    cfg.rewards.dof_vel_limits = -1.0
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    assert M.DQ_LIMITS_SDK[2] == pytest.approx(15.89)
+    env.out_state[:] = 0.0
+    env.out_state[0, 1, 26 + 2] = -16.0           # env 0: FR calf, one physics step, backwards
+    env.out_state[0, 3, 26 + 2] = 5.0
+    env.out_state[1, :, 26 + 1] = 0.9 * 20.0      # env 1: FR thigh at 0.9 of its limit: free
+    q = env._quantities()
+    terms = env._rewards(q)[1]
+    np.testing.assert_allclose(terms["dof_vel_limits"], [-(16.0 - 0.9 * 15.89) * env.dt, 0.0], atol=1e-9)
+
+
+def test_a_joint_beyond_its_speed_limit_for_10_ms_ends_the_episode_as_the_supervisor_would():
+    """Two physics steps in a row beyond the limit end it, also across two policy steps; one
+    alone, or two apart, does not; without trip_joint_speed nothing ends."""
+    cfg = EnvConfig(num_envs=4, num_models=1, terrain="flat", randomise=False, default_start_prob=1.0,
+                    trip_joint_speed=True)
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    calf = 26 + 2
+    env.out_state[:] = 0.0
+    env.out_state[0, 1:3, calf] = 16.5            # 2 in a row
+    env.out_state[1, 1, calf] = -16.5             # 1 alone
+    env.out_state[1, 3, calf] = -16.5             # ... and 1 more, 2 apart
+    env.out_state[2, 3, calf] = 16.5              # the last physics step: continues below
+    env.out_state[3, :, 26] = 19.9                # a hip under its 20 rad/s
+    q = env._quantities()
+    env._rewards(q)
+    done, timeout = env._terminations(q)
+    assert list(done & ~timeout) == [True, False, False, False]
+    env.out_state[:] = 0.0
+    env.out_state[2, 0, calf] = 16.5              # env 2's second in a row, across the boundary
+    env.out_state[1, 0, calf] = -16.5             # env 1: its run ended at step 3 ... continues
+    q = env._quantities()
+    env._rewards(q)
+    done, timeout = env._terminations(q)
+    assert list(done & ~timeout) == [False, True, True, False]
+    off = AliengoEnv(EnvConfig(num_envs=1, num_models=1, terrain="flat", randomise=False,
+                               default_start_prob=1.0), seed=0, nthread=1)
+    off.out_state[:] = 0.0
+    off.out_state[0, :, calf] = 30.0
+    q = off._quantities()
+    off._rewards(q)
+    assert not (off._terminations(q)[0]).any()
+
+
 def test_tilt_weight_ramps_up_over_the_first_second_of_docking():
     """Right after D = 1 a tilted trunk costs what it does with D = 0, half-way through the ramp
     the mean of both weights, after it the full D = 1 weight; the ramp restarts with each request."""
@@ -391,10 +440,12 @@ def test_training_options_set_their_fields_and_leave_the_rest_alone():
     from tools.train import train as TR
     base = TR.make_env_config(TR.parser().parse_args(["--run-dir", "x"]), "flat")
     assert base == EnvConfig(num_envs=base.num_envs, num_models=base.num_models, terrain="flat")
-    scalars = [n for n in TR.ENV_OPTIONS + TR.REWARD_OPTIONS if n not in TR.PAIR_OPTIONS + ("columns",)]
+    scalars = [n for n in TR.ENV_OPTIONS + TR.REWARD_OPTIONS
+               if n not in TR.PAIR_OPTIONS + TR.FLAG_OPTIONS + ("columns",)]
     argv = ["--run-dir", "x"]
     for i, name in enumerate(scalars):
         argv += ["--" + name.replace("_", "-"), str(i + 2)]
+    argv += ["--" + name.replace("_", "-") for name in TR.FLAG_OPTIONS]
     for i, name in enumerate(TR.PAIR_OPTIONS):
         argv += ["--" + name.replace("_", "-"), str(i + 0.5), str(i + 1.5)]
     argv += ["--columns", "rough", "stairs_up"]
@@ -405,6 +456,8 @@ def test_training_options_set_their_fields_and_leave_the_rest_alone():
     for i, name in enumerate(TR.PAIR_OPTIONS):
         assert getattr(cfg, name) == (i + 0.5, i + 1.5), name
     assert cfg.columns == ["rough", "stairs_up"]
+    for name in TR.FLAG_OPTIONS:
+        assert getattr(cfg, name) is True and getattr(base, name) is False, name
 
 
 # ----------------------------------------------------------------------------- the open curriculum
