@@ -15,6 +15,14 @@ keeps each run's recording and summary under DIR/<scenario>/.
 - flat_yaw: 10 s at wz = 0.5 rad/s; mean yaw rate.
 - slope_dock: walking up a 15 degree slope (`--slope DEG`) at 0.3 m/s; D = 1 for 4 s; trunk pitch with D = 0
   against the slope, |g_x| and |g_y| from 1 s after D = 1 to its end.
+- stairs: `--stairs-runs` runs (default 10) on `stairs:<--step-cm>` (default 12): 10 steps up,
+  10 down, 1 m ahead; each walks at 0.5 m/s for 24 s holding its start heading (below) and
+  crosses if the trunk gets past the last tread (x > 9 m) without a fall or a trip.
+- stairs_dock: the same walk with a docking request (`dock on`) 4 s into it, for 5 s: where the
+  robot was, and mean |g_x|, |g_y| from 1 s after the request to its end.
+On the stairs the walk holds its heading the way an operator would with a stick: `himha walk`
+in short overlapping commands, the yaw rate proportional to the heading error the robot's own
+IMU reports in `himha status` (a 4 m wide lane leaves no room for a blind gait's drift).
 The first `--settle` seconds (default 2) of each walk are left out of the means (the gait
 starts from a still stand).
 """
@@ -216,7 +224,122 @@ def slope_dock(args, out):
             **falls(summary)}
 
 
-SCENARIOS = {"flat_forward": flat_forward, "flat_yaw": flat_yaw, "slope_dock": slope_dock}
+STAIRS_END_X_M = 9.0        # src/scene.rs: terrain from 1 m ahead, one 8 m level
+HEADING_GAIN = 1.0          # yaw rate per radian of heading error
+HEADING_WZ_MAX = (0.5, 0.2)  # rad/s, D = 0 / D = 1 (config/aliengo.toml docking_max_wz_radps)
+WALKING_MODES = ("Locomotion", "Docking")   # `himha status --json` mode names
+DOCKING_VX_MAX = 0.3        # m/s, config/aliengo.toml docking_max_vx_mps
+
+
+def heading_wz(yaw0, yaw, docking):
+    """The yaw-rate command that turns the robot back to heading yaw0 (rad), within the limit."""
+    err = math.atan2(math.sin(yaw0 - yaw), math.cos(yaw0 - yaw))
+    lim = HEADING_WZ_MAX[1 if docking else 0]
+    return max(-lim, min(lim, HEADING_GAIN * err))
+
+
+def walk_holding_heading(sim, vx, secs, events=()):
+    """Walks at vx for secs holding the heading the robot had at the start. Each command lasts
+    0.6 s and the next one is sent after 0.3 s, so the walk never lapses between them.
+    events: (seconds into the walk, callable) run once each. Returns why it ended: "done", or
+    "stopped" when the service left Locomotion and Docking (a trip, damping), and the seconds
+    walked."""
+    st = {}
+    sim.wait_for(lambda s: bool(st.update(s) or st), 5.0, "the robot's heading")
+    yaw0 = st["rpy_rad"][2]
+    pending = sorted(events, key=lambda e: e[0])
+    t0 = time.monotonic()
+    procs = []
+    ended = "done"
+    while time.monotonic() - t0 < secs:
+        while pending and time.monotonic() - t0 >= pending[0][0]:
+            pending.pop(0)[1]()
+        st = sim.status()
+        if not st:
+            time.sleep(0.05)
+            continue
+        if procs and st.get("mode") not in WALKING_MODES:   # the first walk starts Locomotion
+            ended = "stopped"
+            break
+        docking = bool(st.get("docking"))
+        wz = heading_wz(yaw0, st["rpy_rad"][2], docking)
+        v = min(vx, DOCKING_VX_MAX) if docking else vx
+        procs.append(sim.cli("walk", "--vx", f"{v:.3f}", "--wz", f"{wz:.3f}", "--for", "0.6", background=True))
+        time.sleep(0.3)
+    walked_s = time.monotonic() - t0
+    for p in procs:
+        try:
+            p.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    return ended, walked_s
+
+
+def stairs_outcome(truth, summary):
+    """Whether a stairs run crossed the flight: the trunk past the last tread, no fall, no trip."""
+    x = [v["pos_m"][0] for v in truth]
+    furthest = max(x) - x[0] if x else 0.0
+    fell = summary["ground_truth"]["falls"] > 0
+    crossed = bool(x) and max(x) > STAIRS_END_X_M and not fell and not summary["trips"]
+    return {"crossed": crossed, "furthest_m": furthest, "fell": fell}
+
+
+def stairs_run(args, out, dock):
+    s = Sim(args.himha, args.policy, f"stairs:{args.step_cm:g}", 40.0, out)
+    s.stand()
+    marks = {}
+
+    def dock_on():
+        marks["on"] = time.time()
+        s.cli("dock", "on", "--lease", "10")
+
+    def dock_off():
+        marks["off"] = time.time()
+        s.cli("dock", "off")
+
+    on_s, off_s = 4.0, 9.0
+    events = [(on_s, dock_on), (off_s, dock_off)] if dock else []
+    t_walk = time.time()
+    ended, walked_s = walk_holding_heading(s, 0.5, 24.0, events)
+    summary = s.finish()
+    truth, _, _ = read_recording(out / "recordings")
+    walked = window(truth, t_walk, time.time())
+    res = {"walk": ended, "walked_s": round(walked_s, 2), **stairs_outcome(walked, summary), **falls(summary)}
+    # the levelling counts only if the robot was still walking when the request ended
+    if dock and "off" in marks:
+        at = window(truth, marks["on"] - 0.05, marks["on"] + 0.05)
+        docked = window(truth, marks["on"] + 1.0, marks["off"])
+        res["request_x_m"] = at[0]["pos_m"][0] if at else None
+        res["request_on_steps"] = bool(at) and 1.0 < at[0]["pos_m"][0] < STAIRS_END_X_M
+        if docked:
+            g = np.array([gravity_xy(v["quat_wxyz"]) for v in docked])
+            res["gx_abs_mean_d1"] = float(np.abs(g[:, 0]).mean())
+            res["gy_abs_mean_d1"] = float(np.abs(g[:, 1]).mean())
+            res["speed_d1_mps"] = float(np.mean([v["vel_body_mps"][0] for v in docked]))
+    return res
+
+
+def stairs_runs(args, out, dock):
+    runs = []
+    for i in range(args.stairs_runs):
+        r = stairs_run(args, out / f"run{i}", dock)
+        print(f"  run {i}: {json.dumps(r)}", flush=True)
+        runs.append(r)
+    res = {"step_cm": args.step_cm, "runs": len(runs), "crossed": sum(r["crossed"] for r in runs),
+           "falls": sum(r["fell"] for r in runs), "per_run": runs}
+    if dock:
+        on = [r for r in runs if r.get("request_on_steps") and "gx_abs_mean_d1" in r]
+        res["requests_on_steps"] = len(on)
+        if on:
+            res["gx_abs_mean_d1"] = float(np.mean([r["gx_abs_mean_d1"] for r in on]))
+            res["gy_abs_mean_d1"] = float(np.mean([r["gy_abs_mean_d1"] for r in on]))
+    return res
+
+
+SCENARIOS = {"flat_forward": flat_forward, "flat_yaw": flat_yaw, "slope_dock": slope_dock,
+             "stairs": lambda args, out: stairs_runs(args, out, dock=False),
+             "stairs_dock": lambda args, out: stairs_runs(args, out, dock=True)}
+DEFAULT_SCENARIOS = ("flat_forward", "flat_yaw", "slope_dock")
 
 
 def main(argv=None):
@@ -224,9 +347,11 @@ def main(argv=None):
     ap.add_argument("--policy", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--himha", type=Path, default=REPO / "target" / "release" / "himha")
-    ap.add_argument("--only", default=",".join(SCENARIOS))
+    ap.add_argument("--only", default=",".join(DEFAULT_SCENARIOS), help=f"of {', '.join(SCENARIOS)}")
     ap.add_argument("--settle", type=float, default=2.0)
     ap.add_argument("--slope", type=float, default=15.0, help="slope_dock's incline, degrees")
+    ap.add_argument("--step-cm", type=float, default=12.0, help="the stairs scenarios' step height, cm")
+    ap.add_argument("--stairs-runs", type=int, default=10, help="runs of each stairs scenario")
     args = ap.parse_args(argv)
     if not args.himha.exists():
         sys.exit(f"{args.himha} does not exist: build it with `cargo build --release`")

@@ -1,0 +1,33 @@
+"""tools/sim_eval.py: the stairs scenarios' heading hold and their pass rule (pure functions; the
+scenarios themselves run `himha sim` on a policy, see the policy card)."""
+
+import math
+
+import sim_eval as S
+
+
+def test_the_heading_hold_turns_back_the_short_way_within_the_limit():
+    assert math.isclose(S.heading_wz(0.0, 0.1, docking=False), -0.1)   # drifted left: turn right
+    assert S.heading_wz(0.0, -2.0, docking=False) == 0.5             # limited, D = 0
+    assert S.heading_wz(0.0, -2.0, docking=True) == 0.2              # the docking yaw limit
+    # across +-pi: 179 deg wanted, -179 deg now is 2 deg to the right of it, not 358 to the left
+    wz = S.heading_wz(math.radians(179), math.radians(-179), docking=False)
+    assert math.isclose(wz, -math.radians(2), abs_tol=1e-9)
+
+
+def truth(xs):
+    return [{"pos_m": [x, 0.0, 0.4]} for x in xs]
+
+
+def summary(falls=0, trips=()):
+    return {"ground_truth": {"falls": falls}, "trips": list(trips)}
+
+
+def test_a_run_crosses_only_past_the_last_tread_without_a_fall_or_a_trip():
+    assert S.stairs_outcome(truth([0.0, 5.0, 9.4]), summary()) == \
+        {"crossed": True, "furthest_m": 9.4, "fell": False}
+    assert not S.stairs_outcome(truth([0.0, 5.0, 8.9]), summary())["crossed"]     # still on it
+    assert not S.stairs_outcome(truth([0.0, 9.4]), summary(falls=1))["crossed"]
+    tripped = S.stairs_outcome(truth([0.0, 9.4]), summary(trips=[{"cause": "joint-velocity"}]))
+    assert not tripped["crossed"] and not tripped["fell"]
+    assert S.stairs_outcome([], summary()) == {"crossed": False, "furthest_m": 0.0, "fell": False}
