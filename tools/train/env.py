@@ -656,12 +656,12 @@ class AliengoEnv:
         fv_xy = np.linalg.norm(q["foot_vel"][..., :2], axis=-1)
         t["foot_clearance"] = w.foot_clearance * np.sum((rel_b[..., 2] + 0.20) ** 2 * np.sqrt(fv_xy), 1)
         t["collision"] = w.collision * q["leg_contact"]
+        moving = (np.linalg.norm(cmd[:, :2], axis=1) > 0.05) | (np.abs(cmd[:, 2]) > 0.1)
         if w.feet_swing_height:
             fp = q["foot_pos"]
             lift = fp[..., 2] - self.hmap.height_at(fp[..., 0], fp[..., 1])
             err = (lift - c.swing_height_m) ** 2 * ~q["contact"]
-            moving_now = (np.linalg.norm(cmd[:, :2], axis=1) > 0.05) | (np.abs(cmd[:, 2]) > 0.1)
-            t["feet_swing_height"] = w.feet_swing_height * np.sum(err, 1) * moving_now
+            t["feet_swing_height"] = w.feet_swing_height * np.sum(err, 1) * moving
         qj = q["q"]
         t["dof_pos_limits"] = w.dof_pos_limits * np.sum(
             np.clip(self.soft_lo - qj, 0, None) + np.clip(qj - self.soft_hi, 0, None), 1)
@@ -671,7 +671,6 @@ class AliengoEnv:
         contact = q["contact"]
         filt = contact | self.last_contact
         first = (self.air_time > 0) & filt
-        moving = (np.linalg.norm(cmd[:, :2], axis=1) > 0.05) | (np.abs(cmd[:, 2]) > 0.1)
         self.air_time += dt
         self.stance_time = np.where(contact, self.stance_time + dt, 0.0)
         t["air_limit"] = w.air_limit * np.sum(np.clip(self.air_time - 0.5, 0, None), 1)
