@@ -9,7 +9,9 @@
 
 Each writes <name>.json (and .npz traces) in DIR. The evaluation model is the nominal one (no
 randomisation), without observation noise, pushes or disturbance forces; the action delay is
-0 or 1 physics step (0-5 ms), the deployment's latency.
+0 or 1 physics step (0-5 ms), the deployment's latency. With --speed-trips a joint beyond the
+deployment's speed limit for 10 ms ends a run as a fall, as the deployment's supervisor ends the
+walk (probes before `himha6` ran without it).
 """
 
 from __future__ import annotations
@@ -49,10 +51,14 @@ def load_policy(path, device="cpu") -> HIMActorCritic:
     return net
 
 
+# the evaluation env's supervisor (main sets it from --speed-trips)
+SUPERVISOR = {"trip_joint_speed": False}
+
+
 def eval_env(n, hmap=None, spawn_xy=(0.0, 0.0), spawn_yaw=0.0, seed=0, randomise=False) -> AliengoEnv:
     cfg = EnvConfig(num_envs=n, num_models=4 if randomise else 1, terrain="custom" if hmap is not None else "flat",
                     noise_level=0.0, max_delay_steps=1, push_interval_s=1e9, force_max=0.0,
-                    randomise=randomise, default_start_prob=1.0, episode_s=1e6)
+                    randomise=randomise, default_start_prob=1.0, episode_s=1e6, **SUPERVISOR)
     env = AliengoEnv(cfg, seed=seed, nthread=2, hmap=hmap, spawn_xy=spawn_xy, spawn_yaw=spawn_yaw)
     return env
 
@@ -263,6 +269,7 @@ def eval_table1(net, out: Path, runs=32, max_s=140.0):
                      "levels": [int(v) for v in level], "displacements": [round(float(v), 2) for v in disp]}
         print("table1", kind, json.dumps({k: v for k, v in res[kind].items() if k not in ("levels", "displacements")}),
               flush=True)
+    res.update(SUPERVISOR)
     res["paper"] = {k: dict(zip(["level_stairs", "level_slopes", "disp_stairs", "disp_slopes", "success_stairs",
                                  "success_slopes"], v)) for k, v in PAPER_TABLE1.items()}
     (out / "table1.json").write_text(json.dumps(res, indent=1))
@@ -277,13 +284,14 @@ def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type
     at least half of its robots would move up."""
     kinds = list(dict.fromkeys(run_cfg.get("columns") or T.TYPES_10))
     n = per_type * len(kinds)
-    res = {"levels": {}, "per_type": per_type}
+    res = {"levels": {}, "per_type": per_type, **SUPERVISOR}
     for lv in levels:
         cfg = EnvConfig(num_envs=n, num_models=1, terrain="curriculum", levels=int(run_cfg.get("levels", 10)),
                         columns=kinds, stairs_m=run_cfg.get("stairs_m"), slope_deg=run_cfg.get("slope_deg"),
                         rough_m=run_cfg.get("rough_m"), terrain_cmd_prob=1.0, dock_episode_prob=0.0,
                         dock_episode_prob_early=0.0, stand_prob=0.0, noise_level=0.0, max_delay_steps=1,
-                        push_interval_s=1e9, force_max=0.0, randomise=False, default_start_prob=1.0)
+                        push_interval_s=1e9, force_max=0.0, randomise=False, default_start_prob=1.0,
+                        **SUPERVISOR)
         env = AliengoEnv(cfg, seed=lv, nthread=nthread)
         env.cmd_progress, env.terrain_unlocked, env.max_level = 1.0, True, cfg.levels - 1
         env.col[:] = np.repeat(np.arange(len(kinds)), per_type)
@@ -332,7 +340,10 @@ def main(argv=None) -> int:
     ap.add_argument("--per-type", type=int, default=16, help="robots per terrain type and level (terrain probe)")
     ap.add_argument("--run-config", type=Path, default=None,
                     help="the run's config.json for the terrain probe (default: beside the checkpoint)")
+    ap.add_argument("--speed-trips", action="store_true",
+                    help="a joint beyond the deployment's speed limit for 10 ms ends a run as a fall")
     args = ap.parse_args(argv)
+    SUPERVISOR["trip_joint_speed"] = args.speed_trips
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     net = load_policy(args.checkpoint)

@@ -698,6 +698,24 @@ def test_terrain_probe_judges_whole_episodes_per_type(tmp_path):
     assert json.loads((tmp_path / "terrain.json").read_text())["per_type"] == 2
 
 
+def test_speed_trips_end_evaluation_runs_as_the_supervisor_would(tmp_path, monkeypatch):
+    """--speed-trips: the evaluation envs end a run whose joint stays beyond its speed limit, and
+    the result says that it was judged so."""
+    from tools.train import evaluate as V
+    monkeypatch.setitem(V.SUPERVISOR, "trip_joint_speed", True)
+    e = V.eval_env(2)
+    e.out_state[:] = 0.0
+    e.out_state[1, :, 26 + 2] = 20.0           # robot 1's FR calf beyond 15.89 rad/s
+    q = e._quantities()
+    e._rewards(q)
+    done, timeout = e._terminations(q)
+    assert list(done & ~timeout) == [False, True]
+    runner = Runner(_small_env(), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    net = V.load_policy(runner.save(tmp_path / "model_0.pt"))
+    res = V.eval_terrain(net, tmp_path, {"columns": ["rough"], "levels": 2}, levels=(1,), per_type=1)
+    assert res["trip_joint_speed"] is True
+
+
 def test_the_ground_reaches_further_than_an_episode_walks():
     """A robot at the centre of a corner tile walking 20 s at 1 m/s away from the tiles stays on
     the height field (past it there is no ground): the border is wider than 20 m minus half a
