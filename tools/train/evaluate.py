@@ -143,6 +143,18 @@ def eval_walk(net, out: Path, n=8, secs=20.0):
             "mean_abs_gx_gy": [float(np.abs(tr["grav"][w][..., 0]).mean()), float(np.abs(tr["grav"][w][..., 1]).mean())],
         }
         print(name, json.dumps(res[name]), flush=True)
+    # a docking request while walking (what a UAV does): 3 s at 0.5 m/s with D = 0, then D = 1
+    # at the docking limit; its speed and feet from 5 s after the request
+    env = eval_env(n, spawn_yaw=0.0)
+    sw = int(3 / 0.02)
+    sched = lambda t, e: _set(e, 0.5 if t < sw else 0.3, 0.0, 0.0, 0.0 if t < sw else 1.0)  # noqa: E731
+    fallen, _, tr = Rollout(net, env).run(sw + steps, sched, ["vel_b", "contact"])
+    w = slice(sw + int(5 / 0.02), None)
+    res["dock_0.3_after_walk"] = {
+        "command": [0.3, 0.0, 0.0], "D": 1.0, "falls": int(fallen.sum()), "runs": n,
+        "mean_vx": float(tr["vel_b"][w][..., 0].mean()),
+        "contact_fraction_FR_FL_RR_RL": [float(v) for v in tr["contact"][w].astype(float).mean((0, 1))]}
+    print("dock_0.3_after_walk", json.dumps(res["dock_0.3_after_walk"]), flush=True)
     # a walk's command lapses: 0.5 m/s for 5 s, then a zero command (what `himha sim` does between
     # phases); how fast the base still moves from 3 s after the stop
     for d in (0.0, 1.0):
