@@ -81,6 +81,9 @@ class EnvConfig:
     columns: list = field(default_factory=lambda: list(T.TYPES_10))
     terrain_seed: int = 0
     border_m: float = T.BORDER          # flat ground around the tiles (runs up to himha5 8296: 4 m)
+    # the stair tiles collide as boxes with vertical risers, as `himha sim`'s stairs (src/scene.rs);
+    # off: the height field, whose 0.1 m samples make each riser a ramp (runs up to himha7)
+    stair_risers: bool = False
     # what a level means, (level 1, top level); None: the legacy scale (T.Scale.legacy)
     stairs_m: tuple | None = None       # step height
     slope_deg: tuple | None = None      # incline of the slope tiles
@@ -170,12 +173,14 @@ class AliengoEnv:
             self.scale = T.Scale(cfg.stairs_m or legacy.step_m, cfg.slope_deg or legacy.slope_deg,
                                  cfg.rough_m or legacy.rough_m)
             self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed, scale=self.scale,
-                                              border=cfg.border_m)
+                                              border=cfg.border_m, risers=cfg.stair_risers)
         self.hmap = self.terrain.hmap
         # where a docking episode may be placed on a slope flank
         self.slope_cols = [i for i, k in enumerate(self.terrain.columns) if k in ("slope", "rough_slope")]
+        ground = self.hmap if self.terrain.collision is None else self.terrain.collision
         self.models, self.minfo = M.build_models(
-            None if cfg.terrain == "flat" else self.hmap, cfg.num_models, self.rng, M.Randomisation() if cfg.randomise else None)
+            None if cfg.terrain == "flat" else ground, cfg.num_models, self.rng, M.Randomisation() if cfg.randomise else None,
+            boxes=self.terrain.boxes)
         m0 = self.models[0]
         self.layout = M.sensor_layout(m0)
         self.datas = [mujoco.MjData(m0) for _ in range(nthread)]

@@ -296,14 +296,14 @@ def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type
     at least half of its robots would move up."""
     kinds = list(dict.fromkeys(run_cfg.get("columns") or T.TYPES_10))
     n = per_type * len(kinds)
-    res = {"levels": {}, "per_type": per_type, **SUPERVISOR}
+    res = {"levels": {}, "per_type": per_type, "stair_risers": bool(run_cfg.get("stair_risers", False)), **SUPERVISOR}
     for lv in levels:
         cfg = EnvConfig(num_envs=n, num_models=1, terrain="curriculum", levels=int(run_cfg.get("levels", 10)),
                         columns=kinds, stairs_m=run_cfg.get("stairs_m"), slope_deg=run_cfg.get("slope_deg"),
                         rough_m=run_cfg.get("rough_m"), terrain_cmd_prob=1.0, dock_episode_prob=0.0,
                         dock_episode_prob_early=0.0, stand_prob=0.0, noise_level=0.0, max_delay_steps=1,
                         push_interval_s=1e9, force_max=0.0, randomise=False, default_start_prob=1.0,
-                        **SUPERVISOR)
+                        stair_risers=bool(run_cfg.get("stair_risers", False)), **SUPERVISOR)
         env = AliengoEnv(cfg, seed=lv, nthread=nthread)
         env.cmd_progress, env.terrain_unlocked, env.max_level = 1.0, True, cfg.levels - 1
         env.col[:] = np.repeat(np.arange(len(kinds)), per_type)
@@ -352,6 +352,8 @@ def main(argv=None) -> int:
     ap.add_argument("--per-type", type=int, default=16, help="robots per terrain type and level (terrain probe)")
     ap.add_argument("--run-config", type=Path, default=None,
                     help="the run's config.json for the terrain probe (default: beside the checkpoint)")
+    ap.add_argument("--stair-risers", action="store_true",
+                    help="the terrain probe's stair tiles with vertical risers, whatever the run used")
     ap.add_argument("--speed-trips", action="store_true",
                     help="a joint beyond the deployment's speed limit for 10 ms ends a run as a fall")
     args = ap.parse_args(argv)
@@ -371,6 +373,8 @@ def main(argv=None) -> int:
     if args.what in ("terrain", "all"):
         cfg_path = args.run_config or args.checkpoint.parent / "config.json"
         run_cfg = json.loads(cfg_path.read_text())["env"] if cfg_path.exists() else {}
+        if args.stair_risers:
+            run_cfg["stair_risers"] = True
         eval_terrain(net, args.out, run_cfg, args.levels, args.per_type, args.threads)
     return 0
 

@@ -81,7 +81,9 @@ class SensorLayout:
         return slice(a, a + dim)
 
 
-def build_spec(hmap: HeightMap | None = None, timestep: float = DT) -> mujoco.MjSpec:
+def build_spec(hmap: HeightMap | None = None, timestep: float = DT, boxes: np.ndarray | None = None) -> mujoco.MjSpec:
+    """The Aliengo with its contact sites and sensors on the height field hmap (None: the model's
+    floor), and static terrain boxes (rows x, y, z, half sizes; terrain.stair_boxes)."""
     spec = mujoco.MjSpec.from_file(str(MODEL_PATH))
     spec.option.timestep = timestep
     # Newton converges in 1-4 iterations here; a lower cap only bounds the worst case
@@ -123,6 +125,9 @@ def build_spec(hmap: HeightMap | None = None, timestep: float = DT) -> mujoco.Mj
         floor.contype = 0
         floor.conaffinity = 0
         floor.pos = [0, 0, hmin - 1.0]
+    for i, b in enumerate(() if boxes is None else boxes):
+        spec.worldbody.add_geom(default=spec.find_default("terrain"), name=f"stair{i}",
+                                type=mujoco.mjtGeom.mjGEOM_BOX, pos=b[:3], size=b[3:], material="grid")
     return spec
 
 
@@ -176,20 +181,21 @@ class Randomisation:
 
 
 def build_models(hmap: HeightMap | None, count: int, rng: np.random.Generator,
-                 rand: Randomisation | None = None, timestep: float = DT):
+                 rand: Randomisation | None = None, timestep: float = DT, boxes: np.ndarray | None = None):
     """count model variants; variant 0 is nominal when rand is None. Returns (models, info) where
     info holds per-model friction, payload, com shift, kp, kd arrays (for the critic)."""
-    spec = build_spec(hmap, timestep)
+    spec = build_spec(hmap, timestep, boxes)
     base = spec.compile()
     trunk = mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_BODY, "trunk")
-    ground = mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_GEOM, "terrain" if hmap is not None else "floor")
+    ground = [mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_GEOM, "terrain" if hmap is not None else "floor")]
+    ground += [mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_GEOM, f"stair{i}") for i in range(0 if boxes is None else len(boxes))]
     models, info = [], {"friction": [], "payload": [], "com": [], "kp": [], "kd": []}
     for k in range(count):
         m = spec.compile() if k else base
         if hmap is not None:
             set_hfield(m, hmap)
         if rand is None:
-            fr, pl, com, gs_p, gs_d = float(m.geom_friction[ground, 0]), 0.0, np.zeros(3), 1.0, 1.0
+            fr, pl, com, gs_p, gs_d = float(m.geom_friction[ground[0], 0]), 0.0, np.zeros(3), 1.0, 1.0
         else:
             fr = rng.uniform(*rand.friction)
             pl = rng.uniform(*rand.payload)

@@ -158,11 +158,41 @@ def tile(kind: str, difficulty: float, n: int, rng, values: dict | None = None) 
     raise ValueError(f"unknown terrain kind {kind!r}")
 
 
+def stair_boxes(step: float, cx: float, cy: float, base: float = 0.0) -> np.ndarray:
+    """Solid boxes for one pyramid-stairs tile centred at (cx, cy), rows (x, y, z, half x, half y,
+    half z): the same treads as pyramid_stairs, with vertical risers. step > 0 rises towards the
+    centre (stairs down from the platform): stacked squares, one step thick each. step < 0 falls
+    towards it (a pit, stairs up out of it): square rings, each from the pit's floor to its tread.
+    base is the tile's height at its border."""
+    n_steps = int(round((TILE / 2.0 - PLATFORM / 2.0) / STEP_WIDTH))
+    rows = []
+    if step > 0:
+        for j in range(1, n_steps + 1):
+            a = TILE / 2.0 - STEP_WIDTH * j
+            rows.append((cx, cy, base + step * (j - 0.5), a, a, step / 2.0))
+    elif step < 0:
+        floor = base + step * n_steps
+        for j in range(n_steps):
+            a = TILE / 2.0 - STEP_WIDTH * j
+            b = a - STEP_WIDTH
+            top = base + step * j
+            hz = (top - floor) / 2.0
+            z = floor + hz
+            m = (a + b) / 2.0
+            rows += [(cx, cy + m, z, a, STEP_WIDTH / 2.0, hz), (cx, cy - m, z, a, STEP_WIDTH / 2.0, hz),
+                     (cx + m, cy, z, STEP_WIDTH / 2.0, b, hz), (cx - m, cy, z, STEP_WIDTH / 2.0, b, hz)]
+    return np.array(rows, dtype=float).reshape(-1, 6)
+
+
 @dataclass
 class TrainingTerrain:
     hmap: HeightMap
     levels: int
     columns: list[str]
+    # with stair risers: the ground MuJoCo collides with (the height field under the stair boxes
+    # lowered to each tile's lowest tread) and the boxes; hmap keeps answering height queries
+    collision: HeightMap | None = None
+    boxes: np.ndarray | None = None
 
     def tile_centre(self, level, col):
         """World (x, y) of the centre of tile (level, col); arrays allowed."""
@@ -170,10 +200,13 @@ class TrainingTerrain:
 
 
 def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: int = 0,
-                     flat: bool = False, scale: Scale | None = None, border: float = BORDER) -> TrainingTerrain:
+                     flat: bool = False, scale: Scale | None = None, border: float = BORDER,
+                     risers: bool = False) -> TrainingTerrain:
     """levels x len(columns) tiles of TILE m, x = level direction, y = column direction, with a
     flat border. Row (level) 0 is flat. flat=True gives one flat map of the same size. scale says
-    what a level means (default: the legacy one); border the flat ground around the tiles (m)."""
+    what a level means (default: the legacy one); border the flat ground around the tiles (m).
+    risers: the stair tiles collide as boxes with vertical risers (stair_boxes) instead of the
+    height field, whose 0.1 m samples make every riser a ramp."""
     columns = list(columns or TYPES_10)
     rng = np.random.default_rng(seed)
     n = int(round(TILE / RES))
@@ -187,7 +220,25 @@ def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: i
             for ci, kind in enumerate(columns):
                 values = None if scale is None else scale.at(lv, levels)
                 h[nb + ci * n: nb + (ci + 1) * n, nb + lv * n: nb + (lv + 1) * n] = tile(kind, d, n, rng, values)
-    return TrainingTerrain(HeightMap(h, x0=-border, y0=-border, res=RES), levels, columns)
+    hmap = HeightMap(h, x0=-border, y0=-border, res=RES)
+    if not risers or flat:
+        return TrainingTerrain(hmap, levels, columns)
+    hc = h.copy()
+    boxes = []
+    for lv in range(1, levels):
+        for ci, kind in enumerate(columns):
+            if kind not in ("stairs_up", "stairs_down"):
+                continue
+            block = (slice(nb + ci * n, nb + (ci + 1) * n), slice(nb + lv * n, nb + (lv + 1) * n))
+            step = float(np.max(np.abs(np.diff(h[block], axis=1))))   # the tile's riser height
+            cx, cy = lv * TILE + TILE / 2.0, ci * TILE + TILE / 2.0
+            boxes.append(stair_boxes(step if kind == "stairs_down" else -step, cx, cy))
+            # under the boxes; the tile's outermost samples keep the border's height, so the
+            # height field's drop to the floor lies under the outer ring, not beside it
+            inner = (slice(block[0].start + 1, block[0].stop - 1), slice(block[1].start + 1, block[1].stop - 1))
+            hc[inner] = h[block].min()
+    collision = HeightMap(hc, x0=-border, y0=-border, res=RES)
+    return TrainingTerrain(hmap, levels, columns, collision, np.concatenate(boxes) if boxes else None)
 
 
 # ----------------------------------------------------------------------------- evaluation tracks

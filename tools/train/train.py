@@ -306,13 +306,13 @@ class Runner:
 # weights (EnvConfig.rewards); an option left out (None) keeps the dataclass's default.
 ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max_level", "dock_start_prob",
                "slope_walk_prob", "stand_prob", "flat_prob", "terrain_cmd_prob", "flank_cmd_prob",
-               "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stairs_m", "slope_deg", "rough_m", "columns")
+               "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel",
                   "dock_track", "feet_swing_height", "dof_vel_limits")
 
 
 PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m")
-FLAG_OPTIONS = ("trip_joint_speed",)   # given without a value: on
+FLAG_OPTIONS = ("trip_joint_speed", "stair_risers")   # given without a value: on
 
 
 def make_env_config(args, terrain) -> EnvConfig:
@@ -384,6 +384,8 @@ def parser() -> argparse.ArgumentParser:
                     help="weight of the penalty on joint speed beyond 0.9 x the deployment's limit (negative)")
     ap.add_argument("--trip-joint-speed", action="store_true", default=None,
                     help="a joint beyond the deployment's speed limit for 10 ms ends the episode as a fall")
+    ap.add_argument("--stair-risers", action="store_true", default=None,
+                    help="stair tiles as boxes with vertical risers instead of the height field's ramps")
     ap.add_argument("--stand-prob", type=float, default=None, help="share of zero commands")
     ap.add_argument("--columns", nargs="+", choices=T.KINDS, default=None,
                     help="terrain type of each curriculum column (default: HIMLoco's proportions)")

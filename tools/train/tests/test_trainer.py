@@ -468,6 +468,47 @@ def _tile(tt, level, col):
     return tt.hmap.heights[nb + col * n: nb + (col + 1) * n, nb + level * n: nb + (level + 1) * n]
 
 
+def _ground_z(model, data, x, y):
+    """Height of the first terrain surface straight below (x, y), by a ray from 5 m up."""
+    gid = np.zeros(1, np.int32)
+    dist = mujoco.mj_ray(model, data, np.array([x, y, 5.0]), np.array([0.0, 0.0, -1.0]), None, 1, -1, gid)
+    return 5.0 - dist
+
+
+def test_stair_risers_are_vertical_and_the_treads_where_the_height_map_says():
+    """--stair-risers: on both stair kinds the ground MuJoCo collides with is at the height map's
+    tread heights mid-tread, and a riser is a step within 2 cm (the height field's is a 0.1 m
+    ramp); the height map that answers queries is the same as without risers."""
+    kw = dict(num_envs=2, num_models=1, terrain="curriculum", levels=3, columns=["stairs_up", "stairs_down"],
+              randomise=False, stairs_m=(0.05, 0.20))
+    env = AliengoEnv(EnvConfig(stair_risers=True, **kw), seed=0, nthread=1)
+    ramp = AliengoEnv(EnvConfig(**kw), seed=0, nthread=1)
+    np.testing.assert_array_equal(env.hmap.heights, ramp.hmap.heights)
+    assert env.terrain.boxes is not None and ramp.terrain.boxes is None
+    m, d = env.models[0], mujoco.MjData(env.models[0])
+    mr, dr = ramp.models[0], mujoco.MjData(ramp.models[0])
+    mujoco.mj_forward(m, d)
+    mujoco.mj_forward(mr, dr)
+    for lv, col in ((2, 0), (2, 1), (1, 0)):
+        cx, cy = env.terrain.tile_centre(lv, col)
+        for j in (0, 3, 7):                     # mid-tread of ring j (0 = outermost), on the -x side
+            x = cx - T.TILE / 2 + T.STEP_WIDTH * (j + 0.5)
+            want = float(env.hmap.height_at(np.array([x]), np.array([cy + 0.31]))[0])
+            assert abs(_ground_z(m, d, x, cy + 0.31) - want) < 1e-3, (lv, col, j)
+        # the riser between ring 2 and ring 3: 1 cm either side of it
+        xr = cx - T.TILE / 2 + T.STEP_WIDTH * 3
+        outer, inner = _ground_z(m, d, xr - 0.01, cy + 0.31), _ground_z(m, d, xr + 0.01, cy + 0.31)
+        step = float(env.scale.at(lv, 3)["step"])
+        assert abs(abs(inner - outer) - step) < 1e-3, (lv, col, inner, outer)
+        ramp_jump = abs(_ground_z(mr, dr, xr + 0.01, cy + 0.31) - _ground_z(mr, dr, xr - 0.01, cy + 0.31))
+        assert ramp_jump < 0.5 * step, (lv, col, ramp_jump)
+    # the height field's drop to a pit's floor stays under the outer ring: at the tile's edge the
+    # ground is the border's height
+    cx, cy = env.terrain.tile_centre(1, 0)
+    assert abs(_ground_z(m, d, cx - T.TILE / 2 + 0.02, cy + 0.31)) < 1e-3
+    assert abs(_ground_z(m, d, cx - T.TILE / 2 - 0.02, cy + 0.31)) < 1e-3
+
+
 def test_terrain_scale_says_what_a_level_is():
     """Stairs from 5 cm at level 1 to 20 cm at the top, slopes to 25 degrees, rough ground with
     its noise amplitude; level 0 flat; without a scale, the legacy one (0.20 m x level / top)."""
