@@ -135,11 +135,17 @@ class Scale:
         return {"step": lerp(self.step_m), "slope": float(t0 + f * (t1 - t0)), "rough": lerp(self.rough_m)}
 
 
+def legacy_values(difficulty: float) -> dict:
+    """A tile's step, slope and noise at difficulty in [0, 1] on the legacy scale (runs himha1-4)."""
+    d = float(difficulty)
+    return {"step": 0.20 * d, "slope": 0.6 * d, "rough": 0.05 * d}
+
+
 def tile(kind: str, difficulty: float, n: int, rng, values: dict | None = None) -> np.ndarray:
     """One tile at difficulty in [0, 1]; difficulty 0 is flat ground for every kind. values (from
     Scale.at) gives the step, slope and noise; without it, the legacy scale of difficulty."""
     d = float(difficulty)
-    v = values or {"step": 0.20 * d, "slope": 0.6 * d, "rough": 0.05 * d}
+    v = values or legacy_values(d)
     slope, step = v["slope"], v["step"]
     if kind == "slope":
         return pyramid_slope(slope if rng.random() < 0.5 else -slope, n)
@@ -214,29 +220,28 @@ def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: i
     ny = len(columns) * n + 2 * nb + 1
     nx = levels * n + 2 * nb + 1
     h = np.zeros((ny, nx))
+    hc = h.copy() if risers and not flat else None   # the ground MuJoCo collides with
+    boxes = []
     if not flat:
         for lv in range(levels):
             d = lv / max(levels - 1, 1)
+            values = legacy_values(d) if scale is None else scale.at(lv, levels)
             for ci, kind in enumerate(columns):
-                values = None if scale is None else scale.at(lv, levels)
-                h[nb + ci * n: nb + (ci + 1) * n, nb + lv * n: nb + (lv + 1) * n] = tile(kind, d, n, rng, values)
+                block = (slice(nb + ci * n, nb + (ci + 1) * n), slice(nb + lv * n, nb + (lv + 1) * n))
+                h[block] = tile(kind, d, n, rng, values)
+                if hc is not None:
+                    hc[block] = h[block]
+                if hc is None or kind not in ("stairs_up", "stairs_down") or values["step"] <= 0.0:
+                    continue
+                step = values["step"] if kind == "stairs_down" else -values["step"]
+                boxes.append(stair_boxes(step, lv * TILE + TILE / 2.0, ci * TILE + TILE / 2.0))
+                # under the boxes; the tile's outermost samples keep the border's height, so the
+                # height field's drop to the floor lies under the outer ring, not beside it
+                inner = (slice(block[0].start + 1, block[0].stop - 1), slice(block[1].start + 1, block[1].stop - 1))
+                hc[inner] = h[block].min()
     hmap = HeightMap(h, x0=-border, y0=-border, res=RES)
-    if not risers or flat:
+    if hc is None:
         return TrainingTerrain(hmap, levels, columns)
-    hc = h.copy()
-    boxes = []
-    for lv in range(1, levels):
-        for ci, kind in enumerate(columns):
-            if kind not in ("stairs_up", "stairs_down"):
-                continue
-            block = (slice(nb + ci * n, nb + (ci + 1) * n), slice(nb + lv * n, nb + (lv + 1) * n))
-            step = float(np.max(np.abs(np.diff(h[block], axis=1))))   # the tile's riser height
-            cx, cy = lv * TILE + TILE / 2.0, ci * TILE + TILE / 2.0
-            boxes.append(stair_boxes(step if kind == "stairs_down" else -step, cx, cy))
-            # under the boxes; the tile's outermost samples keep the border's height, so the
-            # height field's drop to the floor lies under the outer ring, not beside it
-            inner = (slice(block[0].start + 1, block[0].stop - 1), slice(block[1].start + 1, block[1].stop - 1))
-            hc[inner] = h[block].min()
     collision = HeightMap(hc, x0=-border, y0=-border, res=RES)
     return TrainingTerrain(hmap, levels, columns, collision, np.concatenate(boxes) if boxes else None)
 

@@ -507,6 +507,12 @@ def test_stair_risers_are_vertical_and_the_treads_where_the_height_map_says():
     cx, cy = env.terrain.tile_centre(1, 0)
     assert abs(_ground_z(m, d, cx - T.TILE / 2 + 0.02, cy + 0.31)) < 1e-3
     assert abs(_ground_z(m, d, cx - T.TILE / 2 - 0.02, cy + 0.31)) < 1e-3
+    # tiles of other kinds collide where the height map says
+    tt = T.training_terrain(3, ["slope", "stairs_up"], scale=T.Scale((0.05, 0.2), (3, 25), (0.01, 0.05)), risers=True)
+    n, nb = int(round(T.TILE / T.RES)), int(round(T.BORDER / T.RES))
+    slope_rows = slice(nb, nb + n)
+    np.testing.assert_array_equal(tt.collision.heights[slope_rows], tt.hmap.heights[slope_rows])
+    assert tt.hmap.heights[slope_rows].max() > 0.1
 
 
 def test_terrain_scale_says_what_a_level_is():
