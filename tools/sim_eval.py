@@ -36,6 +36,7 @@ import os
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -224,11 +225,19 @@ def slope_dock(args, out):
             **falls(summary)}
 
 
+def docking_limits(config: Path = REPO / "config" / "aliengo.toml"):
+    """(vx m/s, wz rad/s): the deployment's speed limits while docking, from its [command] table."""
+    with open(config, "rb") as f:
+        command = tomllib.load(f)["command"]
+    return float(command["docking_max_vx_mps"]), float(command["docking_max_wz_radps"])
+
+
 STAIRS_END_X_M = 9.0        # src/scene.rs: terrain from 1 m ahead, one 8 m level
 HEADING_GAIN = 1.0          # yaw rate per radian of heading error
-HEADING_WZ_MAX = (0.5, 0.2)  # rad/s, D = 0 / D = 1 (config/aliengo.toml docking_max_wz_radps)
+DOCKING_VX_MAX, DOCKING_WZ_MAX = docking_limits()
+# the heading hold's own cap at D = 0 (a gentle stick), and the deployment's limit at D = 1
+HEADING_WZ_MAX = (0.5, DOCKING_WZ_MAX)
 WALKING_MODES = ("Locomotion", "Docking")   # `himha status --json` mode names
-DOCKING_VX_MAX = 0.3        # m/s, config/aliengo.toml docking_max_vx_mps
 
 
 def heading_wz(yaw0, yaw, docking):

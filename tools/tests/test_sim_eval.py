@@ -31,3 +31,13 @@ def test_a_run_crosses_only_past_the_last_tread_without_a_fall_or_a_trip():
     tripped = S.stairs_outcome(truth([0.0, 9.4]), summary(trips=[{"cause": "joint-velocity"}]))
     assert not tripped["crossed"] and not tripped["fell"]
     assert S.stairs_outcome([], summary()) == {"crossed": False, "furthest_m": 0.0, "fell": False}
+
+
+def test_the_docking_limits_come_from_the_deployment_config(tmp_path):
+    # the shipped config: the heading hold at D = 1 stays within the deployment's yaw limit
+    vx, wz = S.docking_limits()
+    assert S.heading_wz(0.0, -2.0, docking=True) == wz
+    # another config's limits are the ones read, not constants
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text("[command]\ndocking_max_vx_mps = 0.25\ndocking_max_wz_radps = 0.15\n")
+    assert S.docking_limits(cfg) == (0.25, 0.15)
