@@ -33,6 +33,10 @@ class RewardWeights:
     # under it. The body-frame clearance term above is too weak to lift a foot over a riser: the
     # swing of himha4/himha5 peaks at 9-10 cm, where their stairs stop (8.8 cm)
     feet_swing_height: float = 0.0
+    # per touchdown while moving: how far (m) the swing's highest point above the terrain stayed
+    # under swing_height_m. Unlike feet_swing_height it costs nothing for a swing that clears the
+    # target, so standing still is not the cheaper answer to it (at -100 that term stopped D = 1)
+    feet_swing_apex: float = 0.0
     collision: float = -1.0
     dof_pos_limits: float = -10.0
     # per joint, rad/s beyond dof_vel_soft x the deployment's speed limit, at the fastest of the
@@ -225,6 +229,7 @@ class AliengoEnv:
         self.history = np.zeros((E, self.num_obs))
         self.ep_len = np.zeros(E, dtype=np.int64)
         self.air_time = np.zeros((E, 4))
+        self.swing_apex = np.zeros((E, 4))   # highest lift above the terrain in this air phase, m
         self.last_contact = np.zeros((E, 4), bool)
         self.contact_ema = np.full((E, 4), 0.5)
         self.stance_time = np.zeros((E, 4))
@@ -409,6 +414,7 @@ class AliengoEnv:
         self.history[ids] = 0.0
         self.ep_len[ids] = 0
         self.air_time[ids] = 0.0
+        self.swing_apex[ids] = 0.0
         self.last_contact[ids] = True
         self.contact_ema[ids] = 0.5
         self.stance_time[ids] = 0.0
@@ -662,9 +668,10 @@ class AliengoEnv:
         t["foot_clearance"] = w.foot_clearance * np.sum((rel_b[..., 2] + 0.20) ** 2 * np.sqrt(fv_xy), 1)
         t["collision"] = w.collision * q["leg_contact"]
         moving = (np.linalg.norm(cmd[:, :2], axis=1) > 0.05) | (np.abs(cmd[:, 2]) > 0.1)
-        if w.feet_swing_height:
+        if w.feet_swing_height or w.feet_swing_apex:
             fp = q["foot_pos"]
             lift = fp[..., 2] - self.hmap.height_at(fp[..., 0], fp[..., 1])
+        if w.feet_swing_height:
             err = (lift - c.swing_height_m) ** 2 * ~q["contact"]
             t["feet_swing_height"] = w.feet_swing_height * np.sum(err, 1) * moving
         qj = q["q"]
@@ -681,6 +688,11 @@ class AliengoEnv:
         t["air_limit"] = w.air_limit * np.sum(np.clip(self.air_time - 0.5, 0, None), 1)
         t["stance_limit"] = w.stance_limit * np.sum(np.clip(self.stance_time - 0.6, 0, None), 1) * moving
         t["feet_air_time"] = w.feet_air_time * np.sum((self.air_time - c.air_time_target) * first, 1) * moving
+        if w.feet_swing_apex:
+            self.swing_apex = np.where(contact, self.swing_apex, np.maximum(self.swing_apex, lift))
+            short = np.clip(c.swing_height_m - self.swing_apex, 0.0, None) * first
+            t["feet_swing_apex"] = w.feet_swing_apex * np.sum(short, 1) * moving
+            self.swing_apex *= ~filt
         self.air_time *= ~filt
         self.last_contact = contact
         # trot: one diagonal pair (SDK order FR 0, FL 1, RR 2, RL 3) in stance, the other in swing

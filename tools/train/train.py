@@ -60,6 +60,7 @@ class Runner:
         self.cfg = cfg
         self.dev = torch.device(device)
         self.run_dir = Path(run_dir)
+        self.written: dict[int, Path] = {}   # numbered checkpoints saved by this process, by iteration
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.net = HIMActorCritic(46, 6, env.num_critic_obs, 12, tuple(cfg.actor_hidden),
                                   tuple(cfg.critic_hidden), cfg.init_std).to(self.dev)
@@ -94,11 +95,15 @@ class Runner:
         checkpoints pruned as cfg.keep / cfg.keep_every say."""
         path = self.save()
         self.save(self.run_dir / "model_latest.pt")
+        # only what this process wrote: a checkpoint of an earlier stage (one a resume starts
+        # from, or one kept in git because it was measured) is never pruned
+        self.written[int(self.iter)] = path
         if self.cfg.keep > 0:
-            numbered = sorted((int(p.stem[6:]), p) for p in self.run_dir.glob("model_*.pt") if p.stem[6:].isdigit())
+            numbered = sorted(self.written.items())
             for it, p in numbered[:-self.cfg.keep]:
                 if not (self.cfg.keep_every and it % self.cfg.keep_every == 0):
-                    p.unlink()
+                    p.unlink(missing_ok=True)
+                    del self.written[it]
         return path
 
     def load(self, path):
@@ -308,7 +313,7 @@ ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max
                "slope_walk_prob", "stand_prob", "flat_prob", "terrain_cmd_prob", "flank_cmd_prob",
                "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel",
-                  "dock_track", "feet_swing_height", "dof_vel_limits")
+                  "dock_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits")
 
 
 PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m")
@@ -378,6 +383,9 @@ def parser() -> argparse.ArgumentParser:
                     help="weight of the D = 1 penalty on the horizontal speed error, linear (negative)")
     ap.add_argument("--feet-swing-height", type=float, default=None,
                     help="weight of the penalty on a swinging foot's height error above the terrain (negative)")
+    ap.add_argument("--feet-swing-apex", type=float, default=None,
+                    help="weight of the penalty per touchdown on how far (m) the swing's top stayed under"
+                         " --swing-height-m above the terrain (negative)")
     ap.add_argument("--swing-height-m", type=float, default=None,
                     help="the swinging foot's target height above the terrain under it (m)")
     ap.add_argument("--dof-vel-limits", type=float, default=None,

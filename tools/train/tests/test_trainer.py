@@ -344,6 +344,37 @@ def test_a_swinging_foot_pays_for_its_height_error_above_the_terrain_under_it():
     np.testing.assert_allclose(terms["feet_swing_height"], [0.0, -10.0 * 0.1 ** 2 * env.dt, 0.0], atol=1e-9)
 
 
+def test_a_touchdown_pays_for_how_far_its_swing_stayed_under_the_target_height():
+    """At touchdown a foot pays the shortfall (m) of its swing's highest point above the ground
+    under it: nothing for a swing that cleared the target over a step, 5 cm short pays 0.05; a
+    robot standing on all four feet pays nothing, nor one without a command."""
+    cfg = EnvConfig(num_envs=4, num_models=1, terrain="custom", randomise=False, default_start_prob=1.0)
+    cfg.rewards.feet_swing_apex = -50.0
+    hmap = T.fig5_terrain("stairs")
+    env = AliengoEnv(cfg, seed=0, nthread=1, hmap=hmap, spawn_xy=(0.0, 0.0), spawn_yaw=0.0)
+    q = env._quantities()
+    ground = float(env.hmap.height_at(np.array([2.6]), np.array([0.0]))[0])
+    assert ground > 0.05                       # x = 2.6 m is on a step
+    env.commands[:] = [[0.5, 0, 0], [0.5, 0, 0], [0.5, 0, 0], [0, 0, 0]]
+    swinging = np.array([True, True, False, True])   # env 2 stands on all four feet
+    top = np.array([0.13, 0.08, 0.0, 0.08])          # the swing's highest lift above the ground
+
+    def step(lift_m, in_air):
+        feet = np.zeros((4, 4, 3))
+        feet[:, :, 0] = 0.3
+        feet[:, 0] = [2.6, 0.0, 0.0]
+        feet[:, 0, 2] = ground + lift_m
+        contact = np.ones((4, 4), bool)
+        contact[:, 0] = ~(swinging & in_air)
+        return env._rewards(dict(q, foot_pos=feet, contact=contact))[1]["feet_swing_apex"]
+
+    for lift in (0.5 * top, top, 0.5 * top):         # lift-off, the top, coming down
+        assert np.all(step(lift, True) == 0.0)        # nothing is paid in the air
+    paid = step(np.full(4, 0.013), False)            # touchdown on the step
+    np.testing.assert_allclose(paid, [0.0, -50.0 * 0.05 * env.dt, 0.0, 0.0], atol=1e-9)
+    assert np.all(step(np.full(4, 0.013), False) == 0.0)   # once per touchdown
+
+
 def test_joint_speed_beyond_the_deployments_limit_is_paid_for_at_its_fastest_physics_step():
     """The calf's limit is 15.89 rad/s (config/aliengo.toml): 0.9 of it is free; the excess of
     the fastest of the 4 physics steps is paid, per joint and either sign."""
@@ -693,11 +724,14 @@ def test_reset_levels_draws_d0_and_docking_levels():
 
 def test_checkpoints_pruned_and_latest_written(tmp_path):
     """--keep 2 --keep-every 4 with a checkpoint every iteration: the two newest, the multiples
-    of 4 and model_latest.pt (the last iteration) stay; no temporary file is left."""
+    of 4 and model_latest.pt (the last iteration) stay; no temporary file is left. A numbered
+    checkpoint this run did not write (an earlier stage's, kept on purpose) is left alone."""
+    (tmp_path / "model_0.pt").write_bytes(b"an earlier stage's checkpoint")
     runner = Runner(_small_env(), PPOConfig(steps_per_env=2, save_every=1, keep=2, keep_every=4), tmp_path)
     runner.learn(9, None, quiet=True)
     assert sorted(p.name for p in tmp_path.glob("model_*")) == [
-        "model_4.pt", "model_8.pt", "model_9.pt", "model_latest.pt"]
+        "model_0.pt", "model_4.pt", "model_8.pt", "model_9.pt", "model_latest.pt"]
+    assert (tmp_path / "model_0.pt").read_bytes() == b"an earlier stage's checkpoint"
     assert torch.load(tmp_path / "model_latest.pt", weights_only=True)["iter"] == 9
     assert not list(tmp_path.glob("*.tmp"))
 
@@ -723,7 +757,8 @@ def test_train_command_line_runs_resumes_and_keeps_the_terrain_options(tmp_path)
                        cwd=_ROOT, capture_output=True, text=True, timeout=240, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "at iteration 2" in r.stdout
-    assert sorted(p.name for p in run.glob("model_*")) == ["model_3.pt", "model_latest.pt"]
+    # --keep 1 prunes its own checkpoints only: the first stage's last (model_2) stays
+    assert sorted(p.name for p in run.glob("model_*")) == ["model_2.pt", "model_3.pt", "model_latest.pt"]
     rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert [x["iter"] for x in rows] == [1, 2, 3] and "lvl/stairs_up" in rows[-1]
 
