@@ -193,7 +193,9 @@ def eval_slope(net, out: Path, n=8, deg=15.0):
            "D1_max_abs_gy_after_1s": float(np.abs(g[dock_w][..., 1]).max()),
            "D1_mean_abs_gx_after_1s": float(np.abs(g[dock_w][..., 0]).mean()),
            "D1_frac_steps_gx_gy_below_0.05": float(((np.abs(g[dock_w][..., 0]) < 0.05) & (np.abs(g[dock_w][..., 1]) < 0.05)).mean()),
-           "D1_mean_vx": float(tr["vel_b"][dock_w][..., 0].mean())}
+           "D1_mean_vx": float(tr["vel_b"][dock_w][..., 0].mean()),
+           # sideways drift on a zero yaw command (the map is terrain.FIG5_WIDTH_M wide)
+           "max_abs_y_m": float(np.abs(tr["xy"][..., 1]).max())}
     print("slope", json.dumps(res), flush=True)
     tag = "" if deg == 15.0 else f"_{deg:g}"
     np.savez_compressed(out / f"slope{tag}_trace.npz", grav=g.astype(np.float32), x=tr["xy"][..., 0].astype(np.float32))

@@ -287,11 +287,17 @@ def track(kind: str, levels: int = 10, level_len: float = 8.0, width: float = 4.
     return HeightMap(h, x0=-lead_in, y0=-width / 2.0, res=RES), 0.0
 
 
+# m across the probes' map, the robot starting in the middle: a gait that drifts in yaw on a
+# zero yaw command (0.5 rad in 15 s on a slope) must not walk off its side, which a 4 m map let
+# it do and the probe counted as a fall
+FIG5_WIDTH_M = 12.0
+
+
 def fig5_terrain(kind: str, slope_deg: float = 15.0) -> HeightMap:
     """Flat ground, then from x = 1.5 m: 'stairs' (0.12 m up-steps), 'slope' (15 degrees unless
-    slope_deg says otherwise) or 'flat'."""
+    slope_deg says otherwise) or 'flat'; FIG5_WIDTH_M across, centred on y = 0."""
     nx = int(round(14.0 / RES)) + 1
-    ny = int(round(4.0 / RES)) + 1
+    ny = int(round(FIG5_WIDTH_M / RES)) + 1
     x = np.arange(nx) * RES - 2.0
     local = np.clip(x - 1.5, 0.0, None)
     if kind == "stairs":
@@ -302,4 +308,4 @@ def fig5_terrain(kind: str, slope_deg: float = 15.0) -> HeightMap:
         h1 = np.zeros(nx)
     else:
         raise ValueError(kind)
-    return HeightMap(np.repeat(h1[None, :], ny, axis=0), x0=-2.0, y0=-2.0, res=RES)
+    return HeightMap(np.repeat(h1[None, :], ny, axis=0), x0=-2.0, y0=-FIG5_WIDTH_M / 2.0, res=RES)

@@ -810,3 +810,14 @@ def test_the_ground_reaches_further_than_an_episode_walks():
     assert h.x0 + h.size_x - tiles_x >= reach and h.y0 + h.size_y - tiles_y >= reach
     assert env.cfg.border_m == T.BORDER
     assert np.all(h.height_at(np.array([h.x0 + 0.05]), np.array([h.y0 + 0.05])) == 0.0)
+
+
+def test_the_probes_slope_is_wide_enough_for_a_drifting_gait():
+    """The slope probe's robot starts at y = 0 and walks 15 s. A gait drifting 0.5 rad in yaw on
+    a zero yaw command goes about 2 m sideways in that time (himha7 9250 and 11050 did): the
+    slope runs 5 m to either side, the same incline there as on the start line."""
+    h = T.fig5_terrain("slope", 10.0)
+    x = np.array([2.0, 5.0, 8.0])
+    for y in (-5.0, 5.0):
+        np.testing.assert_allclose(h.height_at(x, np.full(3, y)), h.height_at(x, np.zeros(3)), atol=1e-9)
+    assert h.y0 <= -5.0 and h.y0 + h.size_y >= 5.0
