@@ -14,7 +14,8 @@ keeps each run's recording and summary under DIR/<scenario>/.
   Locomotion).
 - flat_yaw: 10 s at wz = 0.5 rad/s; mean yaw rate.
 - slope_dock: walking up a 15 degree slope (`--slope DEG`) at 0.3 m/s; D = 1 for 4 s; trunk pitch with D = 0
-  against the slope, |g_x| and |g_y| from 1 s after D = 1 to its end.
+  against the slope, |g_x| and |g_y| from 1 s after D = 1 to its end. After the 12 s walk the
+  robot stands there with a zero command until the run ends (40 s).
 - stairs: `--stairs-runs` runs (default 10) on `stairs:<--step-cm>` (default 12): 10 steps up,
   10 down, 1 m ahead; each walks at 0.5 m/s for 24 s holding its start heading (below) and
   crosses if the trunk gets past the last tread (x > 9 m) without a fall or a trip.
@@ -24,7 +25,9 @@ On the stairs the walk holds its heading the way an operator would with a stick:
 in short overlapping commands, the yaw rate proportional to the heading error the robot's own
 IMU reports in `himha status` (a 4 m wide lane leaves no room for a blind gait's drift).
 The first `--settle` seconds (default 2) of each walk are left out of the means (the gait
-starts from a still stand).
+starts from a still stand). The slope and stairs scenarios report how far the trunk went
+sideways and when it left the 4 m lane (`max_abs_y_m`, `left_lane_s`): a plant fall after that
+is a walk off the side, not a fall on the terrain.
 """
 
 from __future__ import annotations
@@ -222,6 +225,8 @@ def slope_dock(args, out):
             "gx_abs_max_d1": float(np.abs(g[:, 0]).max()), "gy_abs_max_d1": float(np.abs(g[:, 1]).max()),
             "gx_abs_mean_d1": float(np.abs(g[:, 0]).mean()), "gy_abs_mean_d1": float(np.abs(g[:, 1]).mean()),
             "speed_d1_mps": float(np.mean([v["vel_body_mps"][0] for v in docked])),
+            # after the walk the robot stands on the slope with a zero command until the end
+            "walk_end_s": round(t_end - t_walk, 2), **lane_exit(truth, t_walk),
             **falls(summary)}
 
 
@@ -284,6 +289,19 @@ def walk_holding_heading(sim, vx, secs, events=()):
     return ended, walked_s
 
 
+LANE_HALF_WIDTH_M = 2.0     # src/scene.rs LANE_WIDTH_M / 2: every terrain piece is 4 m wide
+
+
+def lane_exit(truth, t0):
+    """How far the trunk went sideways (max |y|, m) and when (s after t0) it first left the
+    scene's lane, if it did: a robot that drifts on a zero command walks off the slope's or the
+    stairs' side, and the plant counts that as a fall."""
+    ys = [(t - t0, abs(v["pos_m"][1])) for t, v in truth]
+    out = next((t for t, y in ys if y > LANE_HALF_WIDTH_M), None)
+    return {"max_abs_y_m": max((y for _, y in ys), default=0.0),
+            "left_lane_s": None if out is None else round(out, 2)}
+
+
 def stairs_outcome(truth, summary):
     """Whether a stairs run crossed the flight: the trunk past the last tread, no fall, no trip."""
     x = [v["pos_m"][0] for v in truth]
@@ -313,7 +331,8 @@ def stairs_run(args, out, dock):
     summary = s.finish()
     truth, _, _ = read_recording(out / "recordings")
     walked = window(truth, t_walk, time.time())
-    res = {"walk": ended, "walked_s": round(walked_s, 2), **stairs_outcome(walked, summary), **falls(summary)}
+    res = {"walk": ended, "walked_s": round(walked_s, 2), **stairs_outcome(walked, summary),
+           **lane_exit(truth, t_walk), **falls(summary)}
     # the levelling counts only if the robot was still walking when the request ended
     if dock and "off" in marks:
         at = window(truth, marks["on"] - 0.05, marks["on"] + 0.05)

@@ -41,3 +41,11 @@ def test_the_docking_limits_come_from_the_deployment_config(tmp_path):
     cfg = tmp_path / "robot.toml"
     cfg.write_text("[command]\ndocking_max_vx_mps = 0.25\ndocking_max_wz_radps = 0.15\n")
     assert S.docking_limits(cfg) == (0.25, 0.15)
+
+
+def test_a_sideways_drift_off_the_lane_is_told_apart_from_a_fall_on_it():
+    on = [(10.0, {"pos_m": [1.0, y, 0.4]}) for y in (0.0, -0.8, -1.9)]
+    assert S.lane_exit(on, 10.0) == {"max_abs_y_m": 1.9, "left_lane_s": None}
+    off = on + [(32.5, {"pos_m": [1.0, -2.05, 0.1]}), (33.0, {"pos_m": [1.0, -2.4, 0.07]})]
+    assert S.lane_exit(off, 10.0) == {"max_abs_y_m": 2.4, "left_lane_s": 22.5}
+    assert S.lane_exit([], 0.0) == {"max_abs_y_m": 0.0, "left_lane_s": None}
