@@ -55,12 +55,20 @@ def gravity_xy(quat_wxyz):
     return 2.0 * (w * y - x * z), -2.0 * (w * x + y * z)
 
 
+def clear_recordings(out: Path):
+    """A run into the same DIR replaces the last one's recording: read_recording reads every
+    MCAP file under DIR, and two runs' clocks would be read as one run."""
+    for f in sorted((out / "recordings").glob("**/*.mcap")):
+        f.unlink()
+
+
 class Sim:
     """One `himha sim` process on a scene with the recorder on, and the CLI to drive it."""
 
     def __init__(self, himha: Path, policy: Path, scene: str, duration_s: float, out: Path):
         self.himha, self.out = himha, out
         out.mkdir(parents=True, exist_ok=True)
+        clear_recordings(out)
         self.instance = f"eval{os.getpid()}{abs(hash(scene)) % 10000}"
         text = (REPO / "config" / "sim.toml").read_text()
         text = text.replace('"../policies/himha_aliengo.onnx"', json.dumps(str(policy.resolve())))

@@ -49,3 +49,14 @@ def test_a_sideways_drift_off_the_lane_is_told_apart_from_a_fall_on_it():
     off = on + [(32.5, {"pos_m": [1.0, -2.05, 0.1]}), (33.0, {"pos_m": [1.0, -2.4, 0.07]})]
     assert S.lane_exit(off, 10.0) == {"max_abs_y_m": 2.4, "left_lane_s": 22.5}
     assert S.lane_exit([], 0.0) == {"max_abs_y_m": 0.0, "left_lane_s": None}
+
+
+def test_a_second_run_into_the_same_directory_reads_only_its_own_recording(tmp_path):
+    rec = tmp_path / "recordings" / "2026-12-24"
+    rec.mkdir(parents=True)
+    (rec / "old.mcap").write_bytes(b"the last run")
+    (tmp_path / "summary.json").write_text("{}")
+    S.clear_recordings(tmp_path)
+    assert not list(tmp_path.glob("**/*.mcap"))
+    assert (tmp_path / "summary.json").exists()      # only recordings go
+    S.clear_recordings(tmp_path / "never-run")        # nothing there: nothing to do
