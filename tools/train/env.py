@@ -102,6 +102,11 @@ class EnvConfig:
     # along one heading at its D's speeds, instead of the random commands (a docking episode that
     # may stand still learns that a level trunk is cheapest when standing)
     flank_cmd_prob: float = 0.0
+    # ... and at each later command resample (every command_resample_s, and when D flips) such a
+    # walking flank episode stops with this probability: a zero command, no heading hold, for
+    # the rest of the episode. Through `himha sim` the robots drift off an incline standing after
+    # a walk; without this a heading-mode flank episode never stands
+    flank_stop_prob: float = 0.0
     heading_gain: float = 0.5
     # a docking episode moves up only if mean |g_xy|^2 from 1 s after each request stays below this
     dock_level_tilt: float = 0.0025
@@ -244,6 +249,7 @@ class AliengoEnv:
         self.on_flank = np.zeros(E, bool)
         self.on_flat = np.zeros(E, bool)
         self.heading_mode = np.zeros(E, bool)
+        self.stopped = np.zeros(E, bool)     # a heading-mode flank episode that has stopped
         self.heading = np.zeros(E)
         self.whole = np.zeros(E, bool)     # the episode ran from its reset
         self.on_judged = None              # f(ids, up, down) for the episodes the curriculum judges
@@ -304,6 +310,11 @@ class AliengoEnv:
             hi = np.where(dock, c.dock_vx[1], max(vx1, 0.31))[hm]
             cmd[hm] = 0.0
             cmd[hm, 0] = self.rng.uniform(lo, hi)
+        if c.flank_stop_prob > 0.0:
+            # not at the episode's start (ep_len 0): a stop comes after a walk
+            walked = self.heading_mode[ids] & self.on_flank[ids] & (self.ep_len[ids] > 0)
+            self.stopped[ids] |= walked & (self.rng.random(n) < c.flank_stop_prob)
+            cmd[self.stopped[ids]] = 0.0
         self.commands[ids] = cmd
         self.cmd_timer[ids] = c.command_resample_s
 
@@ -325,7 +336,7 @@ class AliengoEnv:
 
     def _steer(self):
         """Heading mode: the yaw-rate command turns the robot back to its episode's heading."""
-        hm = self.heading_mode
+        hm = self.heading_mode & ~self.stopped
         if not hm.any():
             return
         err = np.angle(np.exp(1j * (self.heading[hm] - self._yaw()[hm])))
@@ -363,6 +374,7 @@ class AliengoEnv:
         self.on_flank[ids] = False
         self.on_flat[ids] = False
         self.heading_mode[ids] = False
+        self.stopped[ids] = False
         slope_cols = self.slope_cols
         if (c.dock_slope_prob > 0 or c.slope_walk_prob > 0) and c.terrain == "curriculum" \
                 and self.spawn_xy is None and slope_cols:

@@ -311,6 +311,7 @@ class Runner:
 # weights (EnvConfig.rewards); an option left out (None) keeps the dataclass's default.
 ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max_level", "dock_start_prob",
                "slope_walk_prob", "stand_prob", "flat_prob", "terrain_cmd_prob", "flank_cmd_prob",
+               "flank_stop_prob",
                "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel",
                   "dock_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits")
@@ -409,6 +410,8 @@ def parser() -> argparse.ArgumentParser:
                     help="share of episodes on their curriculum tile that walk forward along one heading")
     ap.add_argument("--flank-cmd-prob", type=float, default=None,
                     help="share of episodes on a slope flank that walk forward along one heading")
+    ap.add_argument("--flank-stop-prob", type=float, default=None,
+                    help="chance that such a walking flank episode stops for good at a later command resample")
     ap.add_argument("--dock-level-tilt", type=float, default=None,
                     help="a docking episode moves up only if its mean |g_xy|^2 from 1 s after each request is below this")
     ap.add_argument("--resume", type=Path, default=None)

@@ -674,6 +674,31 @@ def test_flank_commands_walk_the_incline_along_one_heading():
     assert (off.commands == 0).all()
 
 
+def test_walking_flank_episodes_stop_after_a_walk_and_stay_stopped():
+    """flank_stop_prob 1: at the start a flank episode walks along its heading; at its next
+    command resample it stops (a zero command, and no heading hold turns it), and stays stopped
+    at later resamples; without the option it walks on."""
+    for p_stop, stops in ((1.0, True), (0.0, False)):
+        env = _curriculum_env(16, flank_cmd_prob=1.0, flank_stop_prob=p_stop, stand_prob=0.0,
+                              dock_episode_prob=0.0, dock_episode_prob_early=0.0,
+                              dock_slope_prob=1.0, slope_walk_prob=1.0)
+        env.cmd_progress = 1.0
+        env.reset_idx(np.arange(16))
+        assert env.heading_mode.all() and (env.commands[:, 0] >= 0.3).all()   # walking at first
+        env.ep_len[:] = 500                                                    # 10 s later
+        env.heading[:] = env._yaw() + 0.5                                      # off its heading
+        for _ in range(2):
+            env._resample_commands(np.arange(16))
+            env._steer()
+            if stops:
+                assert env.stopped.all() and (env.commands == 0).all()
+            else:
+                assert not env.stopped.any() and (env.commands[:, 0] >= 0.3).all()
+                assert (env.commands[:, 2] > 0).all()                          # turning back
+        env.reset_idx(np.arange(16))
+        assert not env.stopped.any() and (env.commands[:, 0] >= 0.3).all()     # a new episode walks
+
+
 def test_flat_share_starts_on_the_flat_row_and_leaves_levels_alone():
     env = _curriculum_env(16, flat_prob=1.0)
     env.whole[:] = True
