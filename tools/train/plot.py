@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import sys
 from pathlib import Path
@@ -40,12 +41,24 @@ def _smooth(ax, x, y, **kw):
     ax.plot(x, y, lw=1.2, **kw)
 
 
+def log_files(run: Path) -> list[Path]:
+    """A run's log in order: its finished stages compressed as log_<from>-<to>.jsonl.gz (by
+    their first iteration), then log.jsonl, which the trainer appends to."""
+    def first_iter(p: Path) -> int:
+        head = p.name[len("log_"):].split("-", 1)[0]
+        return int(head) if head.isdigit() else -1
+    done = sorted(run.glob("log_*.jsonl.gz"), key=first_iter)
+    return done + [p for p in [run / "log.jsonl"] if p.exists()]
+
+
 def load(run: Path):
     rows = []
-    for line in (run / "log.jsonl").read_text().splitlines():
-        r = json.loads(line)
-        if "steps" in r:
-            rows.append(r)
+    for f in log_files(run):
+        text = gzip.decompress(f.read_bytes()).decode() if f.suffix == ".gz" else f.read_text()
+        for line in text.splitlines():
+            r = json.loads(line)
+            if "steps" in r:
+                rows.append(r)
     return rows
 
 

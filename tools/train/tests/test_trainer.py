@@ -740,6 +740,21 @@ def test_level_statistics_are_logged_per_type_and_resumed(tmp_path):
     assert set(series) == {"stairs_up", "slope"} and len(series["slope"]) == 1
 
 
+def test_a_runs_log_reads_its_compressed_stages_in_order_then_the_live_log(tmp_path):
+    """Finished stages kept as log_<from>-<to>.jsonl.gz come first, by their first iteration
+    (9 before 10, not as text), then log.jsonl."""
+    import gzip
+    from tools.train import plot
+    def rows(*its):
+        return "".join(json.dumps({"iter": i, "steps": i}) + "\n" for i in its).encode()
+    (tmp_path / "log_10-11.jsonl.gz").write_bytes(gzip.compress(rows(10, 11)))
+    (tmp_path / "log_9-9.jsonl.gz").write_bytes(gzip.compress(rows(9)))
+    (tmp_path / "log.jsonl").write_bytes(rows(12))
+    assert [r["iter"] for r in plot.load(tmp_path)] == [9, 10, 11, 12]
+    (tmp_path / "log.jsonl").unlink()             # a stage just archived, none running
+    assert [r["iter"] for r in plot.load(tmp_path)] == [9, 10, 11]
+
+
 def test_reset_levels_draws_d0_and_docking_levels():
     from tools.train import train as TR
     env = _curriculum_env(200)
