@@ -298,14 +298,15 @@ def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type
     at least half of its robots would move up."""
     kinds = list(dict.fromkeys(run_cfg.get("columns") or T.TYPES_10))
     n = per_type * len(kinds)
-    res = {"levels": {}, "per_type": per_type, "stair_risers": bool(run_cfg.get("stair_risers", False)), **SUPERVISOR}
+    risers = bool(run_cfg.get("stair_risers", False))
+    res = {"levels": {}, "per_type": per_type, "stair_risers": risers, **SUPERVISOR}
     for lv in levels:
         cfg = EnvConfig(num_envs=n, num_models=1, terrain="curriculum", levels=int(run_cfg.get("levels", 10)),
                         columns=kinds, stairs_m=run_cfg.get("stairs_m"), slope_deg=run_cfg.get("slope_deg"),
                         rough_m=run_cfg.get("rough_m"), terrain_cmd_prob=1.0, dock_episode_prob=0.0,
                         dock_episode_prob_early=0.0, stand_prob=0.0, noise_level=0.0, max_delay_steps=1,
                         push_interval_s=1e9, force_max=0.0, randomise=False, default_start_prob=1.0,
-                        stair_risers=bool(run_cfg.get("stair_risers", False)), **SUPERVISOR)
+                        stair_risers=risers, **SUPERVISOR)
         env = AliengoEnv(cfg, seed=lv, nthread=nthread)
         env.cmd_progress, env.terrain_unlocked, env.max_level = 1.0, True, cfg.levels - 1
         env.col[:] = np.repeat(np.arange(len(kinds)), per_type)
