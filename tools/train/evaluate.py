@@ -2,6 +2,7 @@
 
     python3 -m tools.train.evaluate walk   CKPT --out DIR   # flat tracking, yaw, gait, estimator
     python3 -m tools.train.evaluate slope  CKPT --out DIR [--slope-deg 5 10 15]   # D = 0 / D = 1 uphill
+    python3 -m tools.train.evaluate stand  CKPT --out DIR [--slope-deg 10 15]     # stands after the walk
     python3 -m tools.train.evaluate fig5   CKPT --out DIR   # the paper's Fig. 5 protocol
     python3 -m tools.train.evaluate table1 CKPT --out DIR [--runs 32]   # the Table I tracks
     python3 -m tools.train.evaluate terrain CKPT --out DIR [--levels 1 3 5 7 9]  # the curriculum's rule
@@ -203,6 +204,35 @@ def eval_slope(net, out: Path, n=8, deg=15.0):
     return res
 
 
+def eval_slope_stand(net, out: Path, n=8, deg=15.0, walk_s=12.0, stand_s=25.0):
+    """`himha sim`'s slope_dock schedule: walk up at 0.3 m/s for walk_s seconds (D = 1 from 4 s to
+    8 s), then a zero command for stand_s seconds. A landing needs the platform to stay where it
+    stopped: how fast the trunk still moves from 5 s after the stop, and how far it went."""
+    hmap = T.fig5_terrain("slope", deg)
+    env = eval_env(n, hmap, spawn_xy=(0.8, 0.0))
+    stop = int(walk_s / 0.02)
+
+    def sched(t, e):
+        _set(e, 0.3 if t < stop else 0.0, 0.0, 0.0, 1.0 if 200 <= t < 400 else 0.0)
+
+    fallen, fall_step, tr = Rollout(net, env).run(stop + int(stand_s / 0.02), sched, ["xy", "vel_b", "yaw"])
+    still = slice(stop + 250, None)
+    speed = np.linalg.norm(tr["vel_b"][still][..., :2], axis=-1)
+    moved = np.linalg.norm(tr["xy"][-1] - tr["xy"][stop], axis=-1)
+    yaw = np.unwrap(tr["yaw"][stop:], axis=0)
+    res = {"slope_deg": deg, "runs": n, "falls": int(fallen.sum()),
+           "falls_standing": int(np.sum(fall_step >= stop)),
+           "mean_speed_standing_mps": float(speed.mean()),
+           "max_run_mean_speed_standing_mps": float(speed.mean(0).max()),
+           "max_moved_standing_m": float(moved.max()), "mean_moved_standing_m": float(moved.mean()),
+           "max_abs_yaw_change_standing_rad": float(np.abs(yaw[-1] - yaw[0]).max()),
+           # `himha sim`'s scene is a 4 m wide lane: past |y| = 2 m its robot walks off the side
+           "max_abs_y_m": float(np.abs(tr["xy"][..., 1]).max())}
+    print("stand", json.dumps(res), flush=True)
+    (out / f"stand_{deg:g}.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
 def eval_fig5(net, out: Path, n=8):
     """Fig. 5: walk from flat ground onto steps or a slope; D = 1 at policy step 200, 0 at 300."""
     res = {}
@@ -344,7 +374,7 @@ def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["walk", "slope", "fig5", "table1", "terrain", "all"])
+    ap.add_argument("what", choices=["walk", "slope", "stand", "fig5", "table1", "terrain", "all"])
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--runs", type=int, default=32, help="Table I runs per track")
@@ -369,6 +399,9 @@ def main(argv=None) -> int:
     if args.what in ("slope", "all"):
         for deg in args.slope_deg:
             eval_slope(net, args.out, deg=deg)
+    if args.what in ("stand", "all"):
+        for deg in args.slope_deg:
+            eval_slope_stand(net, args.out, deg=deg)
     if args.what in ("fig5", "all"):
         eval_fig5(net, args.out)
     if args.what in ("table1", "all"):

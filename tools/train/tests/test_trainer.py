@@ -198,6 +198,33 @@ def test_evaluation_protocols_run(tmp_path):
     assert np.all(e.docking == 1.0)
 
 
+def test_the_standing_probe_stops_the_walk_and_reports_the_drift(tmp_path, monkeypatch):
+    """evaluate stand: the walk's command lapses to zero and stays there; what the probe reports
+    is measured over the standing part only."""
+    from tools.train import evaluate as V
+    env = _small_env()
+    runner = Runner(env, PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    net = V.load_policy(runner.save(tmp_path / "model_0.pt"))
+    seen = []
+    run = V.Rollout.run
+
+    def spy(self, steps, schedule, record=None):
+        def sched(t, e):
+            schedule(t, e)
+            seen.append((t, float(e.commands[0, 0]), float(e.docking[0])))
+        return run(self, steps, sched, record)
+
+    monkeypatch.setattr(V.Rollout, "run", spy)
+    res = V.eval_slope_stand(net, tmp_path, n=2, deg=10.0, walk_s=0.2, stand_s=5.2)
+    stop = 10
+    assert all(vx == 0.3 for t, vx, _ in seen if t < stop) and all(vx == 0.0 for t, vx, _ in seen if t >= stop)
+    assert all(d == 0.0 for t, _, d in seen if t < 200)
+    saved = json.loads((tmp_path / "stand_10.json").read_text())
+    assert saved == res and res["runs"] == 2 and 0 <= res["falls_standing"] <= res["falls"] <= 2
+    assert res["max_moved_standing_m"] >= res["mean_moved_standing_m"] >= 0.0
+    assert np.isfinite(res["mean_speed_standing_mps"])
+
+
 def test_sim2sim_runs_the_deployment_loop():
     from tools.train import sim2sim
     r = sim2sim.run(REPO_ROOT_POLICY, secs=0.3, vx=0.5)
