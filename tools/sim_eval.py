@@ -234,7 +234,7 @@ def slope_dock(args, out):
             "gx_abs_mean_d1": float(np.abs(g[:, 0]).mean()), "gy_abs_mean_d1": float(np.abs(g[:, 1]).mean()),
             "speed_d1_mps": float(np.mean([v["vel_body_mps"][0] for v in docked])),
             # after the walk the robot stands on the slope with a zero command until the end
-            "walk_end_s": round(t_end - t_walk, 2), **lane_exit(truth, t_walk),
+            "walk_end_s": round(t_end - t_walk, 2), **lane_exit(truth, t_walk), **standing_drift(truth, t_end),
             **falls(summary)}
 
 
@@ -308,6 +308,15 @@ def lane_exit(truth, t0):
     out = next((t for t, y in ys if y > LANE_HALF_WIDTH_M), None)
     return {"max_abs_y_m": max((y for _, y in ys), default=0.0),
             "left_lane_s": None if out is None else round(out, 2)}
+
+
+def standing_drift(truth, t_stop):
+    """How far the trunk went (horizontal, m) after a walk's command lapsed at t_stop (s): a
+    platform the UAV can land on stays where it stopped."""
+    xy = [v["pos_m"][:2] for t, v in truth if t >= t_stop]
+    if not xy:
+        return {"moved_standing_m": 0.0}
+    return {"moved_standing_m": float(max(math.dist(xy[0], p) for p in xy))}
 
 
 def stairs_outcome(truth, summary):

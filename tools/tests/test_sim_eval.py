@@ -3,6 +3,8 @@ scenarios themselves run `himha sim` on a policy, see the policy card)."""
 
 import math
 
+import pytest
+
 import sim_eval as S
 
 
@@ -49,6 +51,13 @@ def test_a_sideways_drift_off_the_lane_is_told_apart_from_a_fall_on_it():
     off = on + [(32.5, {"pos_m": [1.0, -2.05, 0.1]}), (33.0, {"pos_m": [1.0, -2.4, 0.07]})]
     assert S.lane_exit(off, 10.0) == {"max_abs_y_m": 2.4, "left_lane_s": 22.5}
     assert S.lane_exit([], 0.0) == {"max_abs_y_m": 0.0, "left_lane_s": None}
+
+
+def test_the_drift_after_the_walk_counts_from_where_the_robot_stopped():
+    walk = [(t, {"pos_m": [0.3 * t, 0.0, 0.4]}) for t in range(0, 13)]
+    stood = [(t, {"pos_m": [3.6 + 0.03 * (t - 12), 0.04 * (t - 12), 0.4]}) for t in range(13, 40)]
+    assert S.standing_drift(walk + stood, 12.0)["moved_standing_m"] == pytest.approx(0.05 * 27)
+    assert S.standing_drift(walk, 20.0) == {"moved_standing_m": 0.0}
 
 
 def test_a_second_run_into_the_same_directory_reads_only_its_own_recording(tmp_path):
