@@ -843,6 +843,36 @@ fn the_operator_outranks_the_uav_and_an_older_uav_request_never_applies() {
 }
 
 #[test]
+fn the_operators_dock_off_holds_the_uav_off_until_the_operator_says_otherwise() {
+    let mut c = controller();
+    let st = standing();
+    stood(&mut c, &st);
+    accepted(&mut c, &st, WALK);
+    assert!(uav(&mut c, &st, DOCK, now_ns()).refused.is_none());
+    ticks(&mut c, &st, 5);
+    assert_eq!(c.mode(), Mode::Docking);
+    // The operator ends docking; the UAV's next renewal of its request does not bring it back.
+    accepted(&mut c, &st, Request::DockOff);
+    assert_eq!(c.mode(), Mode::Locomotion);
+    assert!(c.uav_held());
+    ticks(&mut c, &st, 5);
+    let r = uav(&mut c, &st, DOCK, now_ns());
+    assert_eq!(r.refused, Some(Refusal::HeldByOperator), "{r}");
+    assert_eq!(c.mode(), Mode::Locomotion);
+    // The UAV may still end docking itself (nothing to end here: no refusal for holding).
+    assert_ne!(
+        uav(&mut c, &st, Request::DockOff, now_ns()).refused,
+        Some(Refusal::HeldByOperator)
+    );
+    // The operator's next walk hands docking back to the UAV.
+    accepted(&mut c, &st, WALK);
+    assert!(!c.uav_held());
+    ticks(&mut c, &st, 5);
+    assert!(uav(&mut c, &st, DOCK, now_ns()).refused.is_none());
+    assert_eq!(c.mode(), Mode::Docking);
+}
+
+#[test]
 fn the_docking_lease_runs_on_time_not_on_ticks() {
     let mut c = controller();
     let st = standing();

@@ -412,6 +412,41 @@ fn after_stand_a_uav_requesting_at_5_hz_leaves_the_robot_standing_while_walking_
     assert!(r.accepted != 0, "after the CLI's dock on: {}", r.text());
 }
 
+#[test]
+fn after_the_operators_dock_off_a_uav_requesting_at_5_hz_does_not_dock_again() {
+    let s = start("");
+    s.stand();
+    s.walk_in_background(&["--vx", "0.2", "--for", "60"]);
+    let uav = Uav::new(&s.instance, "fake_uav_off");
+    let r = uav.dock_on();
+    assert!(r.accepted != 0, "walking, a UAV's request: {}", r.text());
+    s.wait("docking", Duration::from_secs(2), |v| {
+        v["mode"] == "Docking"
+    });
+    // The operator ends docking while the UAV keeps asking: it stays ended.
+    assert!(s.ok(&["dock", "off"]).contains("dock off: mode Locomotion"));
+    let replies = uav.dock_on_at_5_hz(Duration::from_secs(2));
+    assert!(replies.len() >= 8, "{} requests", replies.len());
+    for r in &replies {
+        assert!(
+            r.accepted == 0 && r.text().contains("held by the operator"),
+            "after the operator's dock off, a UAV's request: {} (mode {})",
+            r.text(),
+            r.mode
+        );
+    }
+    let v = s.must_status();
+    assert_eq!(v["mode"], "Locomotion", "{v}");
+    assert_eq!(v["uav_held"], true, "{v}");
+    // The operator's next walk hands docking back to the UAV.
+    s.walk_in_background(&["--vx", "0.2", "--for", "60"]);
+    s.wait("walking again", Duration::from_secs(2), |v| {
+        v["uav_held"] == false
+    });
+    let r = uav.dock_on();
+    assert!(r.accepted != 0, "after the operator's walk: {}", r.text());
+}
+
 /// The first command the robot answered with `a` from `since` on, and how many commands after
 /// it the first damping one came.
 fn damping_after(s: &Service, a: Answer, since: Instant) -> (usize, usize) {

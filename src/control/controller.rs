@@ -191,7 +191,7 @@ pub enum Refusal {
     /// A renewal of a velocity command that is no longer in force.
     NoCommand,
     /// A UAV's docking request while the operator holds the robot (after `stand`, `sit`,
-    /// `damp`, a trip or `clear`), or one the link received before the operator's last command.
+    /// `damp`, `dock off`, a trip or `clear`), or one the link received before the operator's last command.
     HeldByOperator,
     /// Only the operator asks for this.
     OperatorOnly,
@@ -344,8 +344,8 @@ pub struct Controller<E> {
     lease_until_ns: u64,
     /// The time of the tick (or request) being handled, monotonic ns.
     now_ns: u64,
-    /// The operator holds the robot: since `stand`, `sit`, `damp`, a trip or `clear`, until
-    /// the operator's next `walk` or `dock on`, a UAV's docking request is refused.
+    /// The operator holds the robot: since `stand`, `sit`, `damp`, `dock off`, a trip or
+    /// `clear`, until the operator's next `walk` or `dock on`, a UAV's docking request is refused.
     uav_held: bool,
     /// When the operator last spoke (monotonic ns): a UAV request the link received before
     /// that never applies.
@@ -537,6 +537,11 @@ impl<E: PolicyEngine> Controller<E> {
             match req {
                 // The operator's last word wins: a stop holds the robot whatever its outcome.
                 Request::Stand | Request::Sit | Request::Damp | Request::Clear => {
+                    self.uav_held = true;
+                    self.operator_at_ns = self.now_ns;
+                }
+                // So does the operator's end to docking: the UAV's next renewal must not undo it.
+                Request::DockOff if refused.is_none() => {
                     self.uav_held = true;
                     self.operator_at_ns = self.now_ns;
                 }

@@ -41,8 +41,8 @@ pub struct DockingStatus {
     /// queue full) or the service refused.
     pub requests_received: u64,
     pub requests_rejected: u64,
-    /// The operator holds the robot (after `stand`, `sit`, `damp`, a trip or `clear`): docking
-    /// requests are refused until the operator's next `walk` or `dock on`.
+    /// The operator holds the robot (after `stand`, `sit`, `damp`, `dock off`, a trip or
+    /// `clear`): docking requests are refused until the operator's next `walk` or `dock on`.
     #[serde(default)]
     pub held_by_operator: bool,
     /// Why docking requests are refused now, for the UAV to read (null: they are not).
