@@ -11,7 +11,7 @@ use himha::plant::uav_judge::{UavJudge, Verdict};
 use himha::plant::uav_sensors::{SensorOut, SensorParams, UavSensors};
 use himha::plant::{MujocoPlant, Plant, Scene};
 use himha::uav::law::LawKind;
-use himha::uav::phase::Phase;
+use himha::uav::phase::{Abort, Phase};
 use himha::uav::pilot::{Pilot, PilotParams, RobotMode, RobotStatus};
 
 const T0_NS: u64 = 1_000_000_000;
@@ -20,11 +20,13 @@ struct Run {
     verdict: Verdict,
     judge: UavJudge,
     phases: Vec<(f64, Phase)>,
+    aborts: Vec<Abort>,
     seconds: f64,
 }
 
-/// Flies for at most `limit_s` of simulated time over the lying robot (a still plate).
-fn fly(law: LawKind, start: (f64, f64), seed: u64, limit_s: f64) -> Run {
+/// Flies for at most `limit_s` of simulated time over the lying robot (a still plate), whose
+/// docking status reports `mode`.
+fn fly(law: LawKind, start: (f64, f64), seed: u64, limit_s: f64, mode: RobotMode) -> Run {
     let cfg = PlantConfig {
         gyro_noise_std_radps: 0.0,
         ..PlantConfig::default()
@@ -80,8 +82,8 @@ fn fly(law: LawKind, start: (f64, f64), seed: u64, limit_s: f64) -> Run {
             pilot.on_status(RobotStatus {
                 received_ns: now,
                 service: true,
-                mode: RobotMode::Moving,
-                docking: true,
+                mode,
+                docking: mode == RobotMode::Docking,
             });
         }
         if k % 4 == 0 {
@@ -111,13 +113,14 @@ fn fly(law: LawKind, start: (f64, f64), seed: u64, limit_s: f64) -> Run {
         verdict: judge.verdict(),
         judge,
         phases,
+        aborts: aborts.iter().filter_map(|a| a.1).collect(),
         seconds,
     }
 }
 
 #[test]
 fn nftsmc_bf_lands_on_the_still_plate_from_the_side() {
-    let r = fly(LawKind::NftsmcBf, (-1.5, 1.0), 1, 40.0);
+    let r = fly(LawKind::NftsmcBf, (-1.5, 1.0), 1, 40.0, RobotMode::Docking);
     let td = r.judge.touchdown;
     println!(
         "{:?} after {:.1} s, phases {:?}, touchdown {td:?}",
@@ -145,11 +148,33 @@ fn nftsmc_bf_lands_on_the_still_plate_from_the_side() {
 #[test]
 fn every_tracking_law_lands_on_the_still_plate() {
     for law in [LawKind::Pid, LawKind::Smc, LawKind::Nftsmc] {
-        let r = fly(law, (1.2, -1.4), 2, 40.0);
+        let r = fly(law, (1.2, -1.4), 2, 40.0, RobotMode::Docking);
         println!(
             "{law:?}: {:?} after {:.1} s, phases {:?}",
             r.verdict, r.seconds, r.phases
         );
         assert_eq!(r.verdict, Verdict::Landed, "{law:?}: {:?}", r.judge);
     }
+}
+
+#[test]
+fn no_landing_on_a_robot_whose_operator_holds_it_off() {
+    // The robot stands but never grants docking (the operator's `stand` or `dock off`): the
+    // UAV tracks above the calm plate, never descends, and its tracking times out as refused.
+    let r = fly(LawKind::NftsmcBf, (-1.5, 1.0), 1, 32.0, RobotMode::Moving);
+    println!(
+        "{:?} after {:.1} s, phases {:?}",
+        r.verdict, r.seconds, r.phases
+    );
+    assert_ne!(r.verdict, Verdict::Landed, "{:?}", r.judge);
+    assert!(r.judge.touchdown.is_none(), "{:?}", r.judge);
+    let kinds: Vec<Phase> = r.phases.iter().map(|p| p.1).collect();
+    assert!(kinds.contains(&Phase::Tracking), "{kinds:?}");
+    assert!(!kinds.contains(&Phase::Landing), "{kinds:?}");
+    assert_eq!(
+        r.aborts.first(),
+        Some(&Abort::DockingRefused),
+        "{:?}",
+        r.aborts
+    );
 }

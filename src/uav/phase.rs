@@ -2,7 +2,8 @@
 //! at `δ_A` above it), tracking (hold `δ_T` above the marker until the Safety Period holds),
 //! landing (descend at a bounded speed onto the plate), landed (rotors stopped). Tracking and
 //! landing abort on a lost marker, a violated FOV barrier, a Safety Period not reached in time
-//! or a robot trip: the UAV climbs back to acquisition and retries, and gives up after
+//! or a robot trip, and landing on the robot's docking ending (a landing starts only on a
+//! docking robot): the UAV climbs back to acquisition and retries, and gives up after
 //! `max_retries`.
 
 use serde::Serialize;
@@ -31,6 +32,11 @@ pub enum Abort {
     FovViolated,
     SafetyPeriodTimeout,
     RobotTrip,
+    /// Tracking timed out and the robot never reported docking: its operator holds it, or it
+    /// cannot dock.
+    DockingRefused,
+    /// Docking ended under the descending UAV (the operator's `dock off`, or the robot's own).
+    DockingEnded,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -81,6 +87,9 @@ pub struct PhaseInputs {
     pub safety_period: bool,
     /// The robot is there and has not tripped (docking status).
     pub robot_ok: bool,
+    /// ... and is docking: the UAV's request was granted and nobody ended it. A landing starts
+    /// and goes on only on a docking robot, slowed to the docking limits.
+    pub robot_docking: bool,
 }
 
 /// One change, for logs and the report.
@@ -188,11 +197,16 @@ impl PhaseMachine {
                     Some(self.abort(t, Abort::MarkerLost))
                 } else if outside {
                     Some(self.abort(t, Abort::FovViolated))
-                } else if i.safety_period {
+                } else if i.safety_period && i.robot_docking {
                     self.landing_from_m = i.height_above_plate_m.unwrap_or(p.delta_t_m);
                     Some(self.go(t, Phase::Landing, None))
                 } else if self.in_phase_s(t) > p.sp_timeout_s {
-                    Some(self.abort(t, Abort::SafetyPeriodTimeout))
+                    let why = if i.robot_docking {
+                        Abort::SafetyPeriodTimeout
+                    } else {
+                        Abort::DockingRefused
+                    };
+                    Some(self.abort(t, why))
                 } else {
                     None
                 }
@@ -201,6 +215,9 @@ impl PhaseMachine {
                 let low = i.height_above_plate_m.is_some_and(|h| h < p.blind_below_m);
                 if !i.robot_ok {
                     Some(self.abort(t, Abort::RobotTrip))
+                } else if !i.robot_docking {
+                    // The operator's word outranks the UAV's, down to the plate.
+                    Some(self.abort(t, Abort::DockingEnded))
                 } else if marker_lost && !low {
                     Some(self.abort(t, Abort::MarkerLost))
                 } else if outside && !low {
@@ -261,6 +278,7 @@ mod tests {
             relative_vz_mps: 0.0,
             safety_period: false,
             robot_ok: true,
+            robot_docking: true,
         }
     }
 
@@ -383,5 +401,49 @@ mod tests {
         // No acquisition of a robot that is not there.
         assert_eq!(m.update(&trip.at(13.0)), None);
         assert_eq!(m.retries(), 2);
+    }
+
+    #[test]
+    fn no_landing_on_a_robot_that_is_not_docking() {
+        let mut m = PhaseMachine::new(
+            PhaseParams {
+                max_retries: 5,
+                ..params()
+            },
+            0.0,
+        );
+        m.update(&seen(1.0));
+        // Calm, but the robot has not granted docking (its operator holds it): no descent.
+        let held = PhaseInputs {
+            safety_period: true,
+            robot_docking: false,
+            ..seen(2.0)
+        };
+        assert_eq!(m.update(&held), None);
+        assert_eq!(m.phase(), Phase::Tracking);
+        assert_eq!(m.height_setpoint_m(2.0), 0.8);
+        let tr = m.update(&held.at(11.2)).unwrap();
+        assert_eq!(
+            (tr.to, tr.abort),
+            (Phase::Acquisition, Some(Abort::DockingRefused))
+        );
+        // Granted: it lands; docking ended under it: it climbs away.
+        m.update(&seen(12.0));
+        let sp = PhaseInputs {
+            safety_period: true,
+            ..seen(13.0)
+        };
+        assert_eq!(m.update(&sp).unwrap().to, Phase::Landing);
+        let ended = PhaseInputs {
+            robot_docking: false,
+            height_above_plate_m: Some(0.2),
+            ..seen(14.0)
+        };
+        let tr = m.update(&ended).unwrap();
+        assert_eq!(
+            (tr.to, tr.abort),
+            (Phase::Acquisition, Some(Abort::DockingEnded))
+        );
+        assert_eq!(m.height_setpoint_m(14.1), 1.5);
     }
 }

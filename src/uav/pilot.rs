@@ -113,6 +113,7 @@ pub struct RobotStatus {
     pub received_ns: u64,
     pub service: bool,
     pub mode: RobotMode,
+    /// D = 1 in the policy input (held at 0 by the `--hold-d0` ablation even while docking).
     pub docking: bool,
 }
 
@@ -120,8 +121,11 @@ pub struct RobotStatus {
 pub enum RobotMode {
     #[default]
     Unknown,
-    /// Standing up, walking or docking: a platform.
+    /// Standing up or walking: a platform, but not one to land on.
     Moving,
+    /// Docking: the UAV's request was granted (slowed to the docking limits), and neither the
+    /// operator nor a lease has ended it. The only mode a landing starts or goes on in.
+    Docking,
     /// Passive, sitting down, damping (a trip or an e-stop).
     Down,
 }
@@ -129,7 +133,8 @@ pub enum RobotMode {
 impl RobotMode {
     pub fn from_name(mode: &str) -> RobotMode {
         match mode {
-            "StandUp" | "Locomotion" | "Docking" => RobotMode::Moving,
+            "StandUp" | "Locomotion" => RobotMode::Moving,
+            "Docking" => RobotMode::Docking,
             "Passive" | "SitDown" | "Damping" => RobotMode::Down,
             _ => RobotMode::Unknown,
         }
@@ -294,7 +299,7 @@ impl Pilot {
     fn robot_ok(&self, now_ns: u64) -> bool {
         now_ns.saturating_sub(self.status.received_ns) <= self.p.status_max_age_ns
             && self.status.service
-            && self.status.mode == RobotMode::Moving
+            && matches!(self.status.mode, RobotMode::Moving | RobotMode::Docking)
     }
 
     /// The rotor commands for now.
@@ -352,6 +357,7 @@ impl Pilot {
             relative_vz_mps: vel[2] - predicted.map_or(0.0, |(_, v)| v[2]),
             safety_period: safety.both(),
             robot_ok,
+            robot_docking: robot_ok && self.status.mode == RobotMode::Docking,
         };
         let transition = machine.update(&inputs);
         let phase = machine.phase();
