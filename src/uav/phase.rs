@@ -4,7 +4,7 @@
 //! landing abort on a lost marker, a violated FOV barrier, a Safety Period not reached in time
 //! or a robot trip, and landing on the robot's docking ending (a landing starts only on a
 //! docking robot): the UAV climbs back to acquisition and retries, and gives up after
-//! `max_retries`.
+//! `max_retries`, or when the robot went down and stays down.
 
 use serde::Serialize;
 
@@ -59,6 +59,10 @@ pub struct PhaseParams {
     /// Tracking this long without the Safety Period aborts, s.
     pub sp_timeout_s: f64,
     pub max_retries: u32,
+    /// A robot once seen up that stays down (tripped, damped, sitting) or silent this long
+    /// while the UAV waits in acquisition: it gives up rather than hover until its battery
+    /// runs out, s.
+    pub robot_down_give_up_s: f64,
     /// The land detector: the descent setpoint below the gear and the vertical speed relative
     /// to the plate under `touchdown_speed_mps` for `touchdown_hold_s`.
     pub touchdown_speed_mps: f64,
@@ -108,6 +112,10 @@ pub struct PhaseMachine {
     retries: u32,
     landing_from_m: f64,
     quiet_since_s: Option<f64>,
+    /// The robot has been up (a platform) at least once.
+    robot_seen_up: bool,
+    /// Since when the robot has been down, once seen up.
+    robot_down_since_s: Option<f64>,
     pub transitions: Vec<Transition>,
 }
 
@@ -120,6 +128,8 @@ impl PhaseMachine {
             retries: 0,
             landing_from_m: p.delta_t_m,
             quiet_since_s: None,
+            robot_seen_up: false,
+            robot_down_since_s: None,
             transitions: vec![Transition {
                 t_s,
                 to: Phase::Acquisition,
@@ -183,7 +193,18 @@ impl PhaseMachine {
         let t = i.t_s;
         let marker_lost = i.marker_age_s.is_none_or(|a| a > p.marker_lost_s);
         let outside = i.horizontal_error_m.is_some_and(|e| e >= p.d_s_m);
+        if i.robot_ok {
+            self.robot_seen_up = true;
+            self.robot_down_since_s = None;
+        } else if self.robot_seen_up {
+            self.robot_down_since_s.get_or_insert(t);
+        }
+        let down_for_s = self.robot_down_since_s.map_or(0.0, |s| t - s);
         match self.phase {
+            // A robot that went down and stayed down is not coming back soon.
+            Phase::Acquisition if down_for_s >= p.robot_down_give_up_s => {
+                Some(self.go(t, Phase::GaveUp, Some(Abort::RobotTrip)))
+            }
             // Tracking starts over the plate, well inside the barrier.
             Phase::Acquisition => (i.recent_detections >= p.acquire_detections
                 && i.robot_ok
@@ -261,6 +282,7 @@ mod tests {
             d_s_m: 0.6,
             sp_timeout_s: 10.0,
             max_retries: 1,
+            robot_down_give_up_s: 5.0,
             touchdown_speed_mps: 0.1,
             touchdown_hold_s: 0.2,
             rest_height_m: 0.112,
@@ -445,5 +467,44 @@ mod tests {
             (Phase::Acquisition, Some(Abort::DockingEnded))
         );
         assert_eq!(m.height_setpoint_m(14.1), 1.5);
+    }
+
+    #[test]
+    fn a_robot_that_stays_down_is_given_up_on_but_not_one_still_starting() {
+        let mut m = PhaseMachine::new(params(), 0.0);
+        // Not up yet (the service starting, the stand-up not begun): the UAV waits.
+        let down = PhaseInputs {
+            robot_ok: false,
+            ..seen(1.0)
+        };
+        assert_eq!(m.update(&down.at(1.0)), None);
+        assert_eq!(m.update(&down.at(30.0)), None);
+        assert_eq!(m.phase(), Phase::Acquisition);
+        // Up, tracking, then a trip: back to acquisition, and a short trip (cleared, stood up)
+        // is waited out.
+        assert_eq!(m.update(&seen(31.0)).unwrap().to, Phase::Tracking);
+        let tr = m.update(&down.at(32.0)).unwrap();
+        assert_eq!(
+            (tr.to, tr.abort),
+            (Phase::Acquisition, Some(Abort::RobotTrip))
+        );
+        assert_eq!(m.update(&down.at(36.9)), None);
+        assert_eq!(m.update(&seen(37.0)).unwrap().to, Phase::Tracking);
+        // A second trip is one retry too many.
+        m.update(&down.at(38.0));
+        assert_eq!(m.phase(), Phase::GaveUp);
+        // With retries to spare, a robot down for 5 s in acquisition is given up on.
+        let mut m = PhaseMachine::new(
+            PhaseParams {
+                max_retries: 5,
+                ..params()
+            },
+            0.0,
+        );
+        m.update(&seen(1.0));
+        m.update(&down.at(2.0));
+        assert_eq!(m.update(&down.at(6.9)), None);
+        let tr = m.update(&down.at(7.0)).unwrap();
+        assert_eq!((tr.to, tr.abort), (Phase::GaveUp, Some(Abort::RobotTrip)));
     }
 }

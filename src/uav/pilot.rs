@@ -80,6 +80,7 @@ impl PilotParams {
                 d_s_m: 0.5,
                 sp_timeout_s: 20.0,
                 max_retries: 3,
+                robot_down_give_up_s: 15.0,
                 touchdown_speed_mps: 0.1,
                 touchdown_hold_s: 0.2,
                 rest_height_m: iris::REST_HEIGHT_M,
