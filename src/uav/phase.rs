@@ -290,6 +290,17 @@ mod tests {
         }
     }
 
+    /// A machine with retries to spare.
+    fn patient() -> PhaseMachine {
+        PhaseMachine::new(
+            PhaseParams {
+                max_retries: 5,
+                ..params()
+            },
+            0.0,
+        )
+    }
+
     fn seen(t_s: f64) -> PhaseInputs {
         PhaseInputs {
             t_s,
@@ -403,13 +414,7 @@ mod tests {
 
     #[test]
     fn a_trip_or_a_slow_safety_period_aborts() {
-        let mut m = PhaseMachine::new(
-            PhaseParams {
-                max_retries: 5,
-                ..params()
-            },
-            0.0,
-        );
+        let mut m = patient();
         m.update(&seen(1.0));
         assert_eq!(m.update(&seen(11.0)), None);
         let tr = m.update(&seen(11.2)).unwrap();
@@ -427,13 +432,7 @@ mod tests {
 
     #[test]
     fn no_landing_on_a_robot_that_is_not_docking() {
-        let mut m = PhaseMachine::new(
-            PhaseParams {
-                max_retries: 5,
-                ..params()
-            },
-            0.0,
-        );
+        let mut m = patient();
         m.update(&seen(1.0));
         // Calm, but the robot has not granted docking (its operator holds it): no descent.
         let held = PhaseInputs {
@@ -494,13 +493,7 @@ mod tests {
         m.update(&down.at(38.0));
         assert_eq!(m.phase(), Phase::GaveUp);
         // With retries to spare, a robot down for 5 s in acquisition is given up on.
-        let mut m = PhaseMachine::new(
-            PhaseParams {
-                max_retries: 5,
-                ..params()
-            },
-            0.0,
-        );
+        let mut m = patient();
         m.update(&seen(1.0));
         m.update(&down.at(2.0));
         assert_eq!(m.update(&down.at(6.9)), None);
