@@ -54,6 +54,10 @@ class RewardWeights:
     # a zero command, either D: |v_xy| of the base (linear: its pull does not fade near zero, where
     # the exponential tracking reward is flat and a trot in place drifts off)
     stand_vel: float = 0.0
+    # a zero command, either D: per foot in the air. Standing is four feet down: the trot in
+    # place that stand_vel leaves creeps downhill on an incline (1.5-1.7 m in 25 s on 10-15
+    # degrees, himha7 12250) and off `himha sim`'s 4 m lane
+    stand_air: float = 0.0
     # D = 1: |v_cmd_xy - v_xy|, linear: at the docking speeds the exponential tracking reward is
     # nearly flat (0.08 m/s short of 0.3 costs 4 % of it), so levelling by slowing down paid
     dock_track: float = 0.0
@@ -719,6 +723,7 @@ class AliengoEnv:
         # on an incline is what the legs' deviation is for
         t["stand_still"] = w.stand_still * np.sum(np.abs(qj - M.DEFAULT_POSE_SDK), 1) * ~moving * (d < 0.5)
         t["stand_vel"] = w.stand_vel * np.linalg.norm(q["vel_b"][:, :2], axis=1) * ~moving
+        t["stand_air"] = w.stand_air * np.sum(~contact, 1) * ~moving
         t["dock_track"] = w.dock_track * np.sqrt(lin_err) * (d > 0.5)
         t = {k: v * dt for k, v in t.items()}
         self._lin_err = lin_err

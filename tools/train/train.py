@@ -313,7 +313,7 @@ ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max
                "slope_walk_prob", "stand_prob", "flat_prob", "terrain_cmd_prob", "flank_cmd_prob",
                "flank_stop_prob",
                "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns")
-REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel",
+REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel", "stand_air",
                   "dock_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits")
 
 
@@ -380,6 +380,8 @@ def parser() -> argparse.ArgumentParser:
                     help="dead zone of --follow-terrain on |g_xy - g_ref|^2 (default: r_HA's delta)")
     ap.add_argument("--stand-vel", type=float, default=None,
                     help="weight of the penalty on base speed at a zero command, either D (negative)")
+    ap.add_argument("--stand-air", type=float, default=None,
+                    help="weight of the penalty per foot in the air at a zero command, either D (negative)")
     ap.add_argument("--dock-track", type=float, default=None,
                     help="weight of the D = 1 penalty on the horizontal speed error, linear (negative)")
     ap.add_argument("--feet-swing-height", type=float, default=None,

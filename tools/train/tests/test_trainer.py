@@ -333,6 +333,21 @@ def test_zero_command_penalises_base_speed_for_either_d():
     assert np.allclose(terms["stand_vel"], [-0.2 * env.dt, -0.2 * env.dt, 0.0, 0.0])
 
 
+def test_zero_command_penalises_every_foot_in_the_air_for_either_d():
+    """Told to stand, a robot pays per foot off the ground, docking or not (a trot in place
+    creeps downhill); a walking or turning one does not."""
+    cfg = EnvConfig(num_envs=4, num_models=1, terrain="flat", randomise=False, default_start_prob=1.0)
+    cfg.rewards.stand_air = -0.5
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    q = env._quantities()
+    contact = np.array([[True, False, False, True], [True, True, True, True],
+                        [True, False, False, True], [False, True, True, False]])
+    env.commands[:] = [[0, 0, 0], [0, 0, 0], [0.5, 0, 0], [0, 0, 0.5]]
+    env.docking[:] = [1.0, 0.0, 0.0, 1.0]
+    terms = env._rewards(dict(q, contact=contact))[1]
+    assert np.allclose(terms["stand_air"], [-1.0 * env.dt, 0.0, 0.0, 0.0])
+
+
 def test_docking_pays_for_its_speed_error_linearly():
     """With D = 1 a robot 0.1 m/s short of its command pays 0.1 x the weight (an exponential
     reward would barely notice); with D = 0 the term is off."""
