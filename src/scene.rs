@@ -36,6 +36,16 @@ const RAMP_HALF_THICKNESS_M: f64 = 0.05;
 pub const MAX_SLOPE_DEG: f64 = 40.0;
 pub const MAX_STEP_CM: f64 = 30.0;
 
+/// The terrain's place in the world: x along the lane, y = 0 its centre line.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Extent {
+    /// Past |y| = this the trunk is beside the terrain, m.
+    pub lane_half_width_m: f64,
+    /// The terrain's first and last x, m.
+    pub from_x_m: f64,
+    pub to_x_m: f64,
+}
+
 /// A scene name that is not one of the scenes.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error(
@@ -126,6 +136,26 @@ impl Scene {
             }
             _ => None,
         }
+    }
+
+    /// Where the terrain lies (None on flat ground): a script tells a walk over it from a walk
+    /// off its side or short of its end with these, not with copies of this module's constants.
+    pub fn extent(&self) -> Option<Extent> {
+        let lane_half_width_m = LANE_WIDTH_M / 2.0;
+        if self.incline().is_some() {
+            return Some(Extent {
+                lane_half_width_m,
+                from_x_m: -SLOPE_BEHIND_M,
+                to_x_m: SLOPE_AHEAD_M,
+            });
+        }
+        let levels = self.levels();
+        let (first, last) = (levels.first()?, levels.last()?);
+        Some(Extent {
+            lane_half_width_m,
+            from_x_m: first.0,
+            to_x_m: last.0 + LEVEL_LENGTH_M,
+        })
     }
 
     /// The height of the ground at `x` on the centre line (the terrain's top surface).
@@ -275,6 +305,21 @@ fn ramp(out: &mut String, name: &str, a: [f64; 2], b: [f64; 2], half_w: f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_extent_is_where_the_terrain_geoms_are() {
+        assert_eq!(Scene::Flat.extent(), None);
+        let e = Scene::Stairs { step_m: 0.12 }.extent().unwrap();
+        assert_eq!((e.lane_half_width_m, e.from_x_m, e.to_x_m), (2.0, 1.0, 9.0));
+        // the level's last step down (one step high) ends at 8.6 m; its last tread is the floor
+        let s = Scene::Stairs { step_m: 0.12 };
+        assert!((s.ground_height_m(8.5) - 0.12).abs() < 1e-12);
+        assert_eq!((s.ground_height_m(8.7), s.ground_height_m(9.1)), (0.0, 0.0));
+        let e = Scene::TrackSlopes.extent().unwrap();
+        assert_eq!((e.from_x_m, e.to_x_m), (1.0, 81.0));
+        let e = Scene::Slope { deg: 10.0 }.extent().unwrap();
+        assert_eq!((e.from_x_m, e.to_x_m), (-3.0, 12.0));
+    }
 
     #[test]
     fn names_parse_and_bad_ones_are_refused() {

@@ -46,6 +46,10 @@ pub fn run_json(
             "physics": cfg.plant.physics,
             "scene": (cfg.plant.physics == himha::config::PlantPhysics::Mujoco)
                 .then(|| cfg.plant.mujoco.scene.clone()),
+            "scene_extent": (cfg.plant.physics == himha::config::PlantPhysics::Mujoco)
+                .then(|| cfg.plant.mujoco.scene.parse::<himha::scene::Scene>().ok())
+                .flatten()
+                .and_then(|s| s.extent()),
             "describe": plant,
             "commands": ps.commands,
             "replies": ps.replies,
