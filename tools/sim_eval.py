@@ -234,7 +234,8 @@ def slope_dock(args, out):
             "gx_abs_mean_d1": float(np.abs(g[:, 0]).mean()), "gy_abs_mean_d1": float(np.abs(g[:, 1]).mean()),
             "speed_d1_mps": float(np.mean([v["vel_body_mps"][0] for v in docked])),
             # after the walk the robot stands on the slope with a zero command until the end
-            "walk_end_s": round(t_end - t_walk, 2), **lane_exit(truth, t_walk), **standing_drift(truth, t_end),
+            "walk_end_s": round(t_end - t_walk, 2), **lane_exit(truth, t_walk, scene_extent(summary)),
+            **standing_drift(truth, t_end),
             **falls(summary)}
 
 
@@ -245,7 +246,6 @@ def docking_limits(config: Path = REPO / "config" / "aliengo.toml"):
     return float(command["docking_max_vx_mps"]), float(command["docking_max_wz_radps"])
 
 
-STAIRS_END_X_M = 9.0        # src/scene.rs: terrain from 1 m ahead, one 8 m level
 HEADING_GAIN = 1.0          # yaw rate per radian of heading error
 DOCKING_VX_MAX, DOCKING_WZ_MAX = docking_limits()
 # the heading hold's own cap at D = 0 (a gentle stick), and the deployment's limit at D = 1
@@ -297,15 +297,22 @@ def walk_holding_heading(sim, vx, secs, events=()):
     return ended, walked_s
 
 
-LANE_HALF_WIDTH_M = 2.0     # src/scene.rs LANE_WIDTH_M / 2: every terrain piece is 4 m wide
 
 
-def lane_exit(truth, t0):
+def scene_extent(summary):
+    """Where the run's terrain lies (`himha sim`'s summary: lane half-width, first and last x)."""
+    extent = summary["plant"].get("scene_extent")
+    if extent is None:
+        raise ValueError(f"the run's summary has no scene extent (scene {summary['plant'].get('scene')!r})")
+    return extent
+
+
+def lane_exit(truth, t0, extent):
     """How far the trunk went sideways (max |y|, m) and when (s after t0) it first left the
     scene's lane, if it did: a robot that drifts on a zero command walks off the slope's or the
     stairs' side, and the plant counts that as a fall."""
     ys = [(t - t0, abs(v["pos_m"][1])) for t, v in truth]
-    out = next((t for t, y in ys if y > LANE_HALF_WIDTH_M), None)
+    out = next((t for t, y in ys if y > extent["lane_half_width_m"]), None)
     return {"max_abs_y_m": max((y for _, y in ys), default=0.0),
             "left_lane_s": None if out is None else round(out, 2)}
 
@@ -324,7 +331,7 @@ def stairs_outcome(truth, summary):
     x = [v["pos_m"][0] for v in truth]
     furthest = max(x) - x[0] if x else 0.0
     fell = summary["ground_truth"]["falls"] > 0
-    crossed = bool(x) and max(x) > STAIRS_END_X_M and not fell and not summary["trips"]
+    crossed = bool(x) and max(x) > scene_extent(summary)["to_x_m"] and not fell and not summary["trips"]
     return {"crossed": crossed, "furthest_m": furthest, "fell": fell}
 
 
@@ -349,13 +356,14 @@ def stairs_run(args, out, dock):
     truth, _, _ = read_recording(out / "recordings")
     walked = window(truth, t_walk, time.time())
     res = {"walk": ended, "walked_s": round(walked_s, 2), **stairs_outcome(walked, summary),
-           **lane_exit(truth, t_walk), **falls(summary)}
+           **lane_exit(truth, t_walk, scene_extent(summary)), **falls(summary)}
     # the levelling counts only if the robot was still walking when the request ended
     if dock and "off" in marks:
         at = window(truth, marks["on"] - 0.05, marks["on"] + 0.05)
         docked = window(truth, marks["on"] + 1.0, marks["off"])
         res["request_x_m"] = at[0]["pos_m"][0] if at else None
-        res["request_on_steps"] = bool(at) and 1.0 < at[0]["pos_m"][0] < STAIRS_END_X_M
+        extent = scene_extent(summary)
+        res["request_on_steps"] = bool(at) and extent["from_x_m"] < at[0]["pos_m"][0] < extent["to_x_m"]
         if docked:
             g = np.array([gravity_xy(v["quat_wxyz"]) for v in docked])
             res["gx_abs_mean_d1"] = float(np.abs(g[:, 0]).mean())

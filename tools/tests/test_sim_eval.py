@@ -21,8 +21,12 @@ def truth(xs):
     return [{"pos_m": [x, 0.0, 0.4]} for x in xs]
 
 
+STAIRS_12 = {"lane_half_width_m": 2.0, "from_x_m": 1.0, "to_x_m": 9.0}   # `himha sim`'s summary
+
+
 def summary(falls=0, trips=()):
-    return {"ground_truth": {"falls": falls}, "trips": list(trips)}
+    return {"ground_truth": {"falls": falls}, "trips": list(trips),
+            "plant": {"scene": "stairs:12", "scene_extent": STAIRS_12}}
 
 
 def test_a_run_crosses_only_past_the_last_tread_without_a_fall_or_a_trip():
@@ -33,6 +37,11 @@ def test_a_run_crosses_only_past_the_last_tread_without_a_fall_or_a_trip():
     tripped = S.stairs_outcome(truth([0.0, 9.4]), summary(trips=[{"cause": "joint-velocity"}]))
     assert not tripped["crossed"] and not tripped["fell"]
     assert S.stairs_outcome([], summary()) == {"crossed": False, "furthest_m": 0.0, "fell": False}
+    # the end of the flight is where the summary says the terrain ends
+    longer = dict(summary(), plant={"scene": "stairs:12", "scene_extent": dict(STAIRS_12, to_x_m=17.0)})
+    assert not S.stairs_outcome(truth([0.0, 9.4]), longer)["crossed"]
+    with pytest.raises(ValueError, match="no scene extent"):
+        S.stairs_outcome(truth([0.0, 9.4]), dict(summary(), plant={"scene": "flat", "scene_extent": None}))
 
 
 def test_the_docking_limits_come_from_the_deployment_config(tmp_path):
@@ -47,10 +56,12 @@ def test_the_docking_limits_come_from_the_deployment_config(tmp_path):
 
 def test_a_sideways_drift_off_the_lane_is_told_apart_from_a_fall_on_it():
     on = [(10.0, {"pos_m": [1.0, y, 0.4]}) for y in (0.0, -0.8, -1.9)]
-    assert S.lane_exit(on, 10.0) == {"max_abs_y_m": 1.9, "left_lane_s": None}
+    assert S.lane_exit(on, 10.0, STAIRS_12) == {"max_abs_y_m": 1.9, "left_lane_s": None}
     off = on + [(32.5, {"pos_m": [1.0, -2.05, 0.1]}), (33.0, {"pos_m": [1.0, -2.4, 0.07]})]
-    assert S.lane_exit(off, 10.0) == {"max_abs_y_m": 2.4, "left_lane_s": 22.5}
-    assert S.lane_exit([], 0.0) == {"max_abs_y_m": 0.0, "left_lane_s": None}
+    assert S.lane_exit(off, 10.0, STAIRS_12) == {"max_abs_y_m": 2.4, "left_lane_s": 22.5}
+    assert S.lane_exit([], 0.0, STAIRS_12) == {"max_abs_y_m": 0.0, "left_lane_s": None}
+    # a wider lane is the summary's to say
+    assert S.lane_exit(off, 10.0, dict(STAIRS_12, lane_half_width_m=3.0))["left_lane_s"] is None
 
 
 def test_the_drift_after_the_walk_counts_from_where_the_robot_stopped():
