@@ -310,7 +310,7 @@ class Runner:
 # Options that set one field of the environment's configuration (EnvConfig) or of its reward
 # weights (EnvConfig.rewards); an option left out (None) keeps the dataclass's default.
 ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max_level", "dock_start_prob",
-               "slope_walk_prob", "stand_prob", "flat_prob", "terrain_cmd_prob", "flank_cmd_prob",
+               "slope_walk_prob", "stand_prob", "turn_prob", "flat_prob", "terrain_cmd_prob", "flank_cmd_prob",
                "flank_stop_prob",
                "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel", "stand_air",
@@ -398,6 +398,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--stair-risers", action="store_true", default=None,
                     help="stair tiles as boxes with vertical risers instead of the height field's ramps")
     ap.add_argument("--stand-prob", type=float, default=None, help="share of zero commands")
+    ap.add_argument("--turn-prob", type=float, default=None,
+                    help="share of commands that turn in place (D = 0; a zero linear command)")
     ap.add_argument("--columns", nargs="+", choices=T.KINDS, default=None,
                     help="terrain type of each curriculum column (default: HIMLoco's proportions)")
     ap.add_argument("--stairs-m", type=float, nargs=2, default=None, metavar=("FIRST", "TOP"),
