@@ -297,8 +297,6 @@ def walk_holding_heading(sim, vx, secs, events=()):
     return ended, walked_s
 
 
-
-
 def scene_extent(summary):
     """Where the run's terrain lies (`himha sim`'s summary: lane half-width, first and last x)."""
     extent = summary["plant"].get("scene_extent")

@@ -191,7 +191,8 @@ pub enum Refusal {
     /// A renewal of a velocity command that is no longer in force.
     NoCommand,
     /// A UAV's docking request while the operator holds the robot (after `stand`, `sit`,
-    /// `damp`, `dock off`, a trip or `clear`), or one the link received before the operator's last command.
+    /// `damp`, `dock off`, a trip or `clear`), or one the link received before the operator's
+    /// last command.
     HeldByOperator,
     /// Only the operator asks for this.
     OperatorOnly,
