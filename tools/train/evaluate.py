@@ -320,7 +320,7 @@ def eval_table1(net, out: Path, runs=32, max_s=140.0):
     return res
 
 
-def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type=16, nthread=1):
+def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type=16, nthread=1, source=None):
     """The terrain curriculum's rule at fixed levels: per terrain type of the run's curriculum
     (its columns and scale from run_cfg, a config.json "env"), per_type robots start on the tile
     of each level, each walks one whole episode forward along a heading (the --terrain-cmd-prob
@@ -329,7 +329,8 @@ def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type
     kinds = list(dict.fromkeys(run_cfg.get("columns") or T.TYPES_10))
     n = per_type * len(kinds)
     risers = bool(run_cfg.get("stair_risers", False))
-    res = {"levels": {}, "per_type": per_type, "stair_risers": risers, **SUPERVISOR}
+    # source: the run config the curriculum came from (None: EnvConfig's defaults)
+    res = {"levels": {}, "per_type": per_type, "stair_risers": risers, "run_config": source, **SUPERVISOR}
     for lv in levels:
         cfg = EnvConfig(num_envs=n, num_models=1, terrain="curriculum", levels=int(run_cfg.get("levels", 10)),
                         columns=kinds, stairs_m=run_cfg.get("stairs_m"), slope_deg=run_cfg.get("slope_deg"),
@@ -408,10 +409,16 @@ def main(argv=None) -> int:
         eval_table1(net, args.out, args.runs)
     if args.what in ("terrain", "all"):
         cfg_path = args.run_config or args.checkpoint.parent / "config.json"
-        run_cfg = json.loads(cfg_path.read_text())["env"] if cfg_path.exists() else {}
+        if cfg_path.exists():
+            run_cfg, source = json.loads(cfg_path.read_text())["env"], str(cfg_path)
+        else:
+            # a checkpoint copied out of its run: its levels would mean other steps and slopes
+            print(f"evaluate terrain: no {cfg_path}: the default curriculum's columns and scales, not the "
+                  "run's (give --run-config)", file=sys.stderr)
+            run_cfg, source = {}, None
         if args.stair_risers:
             run_cfg["stair_risers"] = True
-        eval_terrain(net, args.out, run_cfg, args.levels, args.per_type, args.threads)
+        eval_terrain(net, args.out, run_cfg, args.levels, args.per_type, args.threads, source)
     return 0
 
 

@@ -859,7 +859,26 @@ def test_terrain_probe_judges_whole_episodes_per_type(tmp_path):
     for kind in ("rough", "stairs_up"):
         assert row[kind]["runs"] == 2 and 0 <= row[kind]["up"] + row[kind]["down"] <= 1
     assert set(res["highest_passed"]) == {"rough", "stairs_up"}
-    assert json.loads((tmp_path / "terrain.json").read_text())["per_type"] == 2
+    saved = json.loads((tmp_path / "terrain.json").read_text())
+    assert saved["per_type"] == 2 and saved["run_config"] is None
+
+
+def test_terrain_probe_says_which_run_config_its_levels_come_from(tmp_path, monkeypatch, capsys):
+    """A checkpoint copied out of its run has no config.json beside it: the probe says it falls
+    back to the default curriculum (its levels mean other steps and slopes) and records that."""
+    from tools.train import evaluate as V
+    runner = Runner(_small_env(), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    ck = runner.save(tmp_path / "model_0.pt")
+    seen = {}
+    monkeypatch.setattr(V, "eval_terrain", lambda net, out, run_cfg, *a: seen.update(cfg=run_cfg, source=a[-1]))
+    V.main(["terrain", str(ck), "--out", str(tmp_path / "a")])
+    assert seen == {"cfg": {}, "source": None}
+    assert "default curriculum" in capsys.readouterr().err
+    cfg = tmp_path / "run.json"
+    cfg.write_text(json.dumps({"env": {"columns": ["rough"], "stairs_m": [0.05, 0.2]}}))
+    V.main(["terrain", str(ck), "--out", str(tmp_path / "b"), "--run-config", str(cfg)])
+    assert seen == {"cfg": {"columns": ["rough"], "stairs_m": [0.05, 0.2]}, "source": str(cfg)}
+    assert capsys.readouterr().err == ""
 
 
 def test_speed_trips_end_evaluation_runs_as_the_supervisor_would(tmp_path, monkeypatch):
