@@ -215,7 +215,8 @@ def eval_slope_stand(net, out: Path, n=8, deg=15.0, walk_s=12.0, stand_s=25.0):
     def sched(t, e):
         _set(e, 0.3 if t < stop else 0.0, 0.0, 0.0, 1.0 if 200 <= t < 400 else 0.0)
 
-    fallen, fall_step, tr = Rollout(net, env).run(stop + int(stand_s / 0.02), sched, ["xy", "vel_b", "yaw"])
+    fallen, fall_step, tr = Rollout(net, env).run(stop + int(stand_s / 0.02), sched,
+                                                  ["xy", "vel_b", "yaw", "contact"])
     still = slice(stop + 250, None)
     speed = np.linalg.norm(tr["vel_b"][still][..., :2], axis=-1)
     moved = np.linalg.norm(tr["xy"][-1] - tr["xy"][stop], axis=-1)
@@ -226,6 +227,8 @@ def eval_slope_stand(net, out: Path, n=8, deg=15.0, walk_s=12.0, stand_s=25.0):
            "max_run_mean_speed_standing_mps": float(speed.mean(0).max()),
            "max_moved_standing_m": float(moved.max()), "mean_moved_standing_m": float(moved.mean()),
            "max_abs_yaw_change_standing_rad": float(np.abs(yaw[-1] - yaw[0]).max()),
+           # standing is four feet down; a trot in place is what creeps
+           "four_feet_down_frac_standing": float((tr["contact"][still].sum(-1) == 4).mean()),
            # `himha sim`'s scene is a 4 m wide lane: past |y| = 2 m its robot walks off the side
            "max_abs_y_m": float(np.abs(tr["xy"][..., 1]).max())}
     print("stand", json.dumps(res), flush=True)

@@ -223,6 +223,7 @@ def test_the_standing_probe_stops_the_walk_and_reports_the_drift(tmp_path, monke
     assert saved == res and res["runs"] == 2 and 0 <= res["falls_standing"] <= res["falls"] <= 2
     assert res["max_moved_standing_m"] >= res["mean_moved_standing_m"] >= 0.0
     assert np.isfinite(res["mean_speed_standing_mps"])
+    assert 0.0 <= res["four_feet_down_frac_standing"] <= 1.0
 
 
 def test_sim2sim_runs_the_deployment_loop():
