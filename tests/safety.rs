@@ -447,6 +447,13 @@ fn after_the_operators_dock_off_a_uav_requesting_at_5_hz_does_not_dock_again() {
     assert!(r.accepted != 0, "after the operator's walk: {}", r.text());
 }
 
+/// Commands a loaded machine may add to a reaction: a state that lands just after the loop's
+/// read waits one tick, and a scheduling hiccup on a busy two-core machine can do so twice.
+/// The reaction's time is bounded separately (`REACTION_BOUND`).
+const LATE_STATE_SLACK: usize = 2;
+/// From the first faulty frame the robot sent to the damping command it received.
+const REACTION_BOUND: Duration = Duration::from_millis(100);
+
 /// The first command the robot answered with `a` from `since` on, and how many commands after
 /// it the first damping one came.
 fn damping_after(s: &Service, a: Answer, since: Instant) -> (usize, usize) {
@@ -481,12 +488,13 @@ fn a_joint_velocity_beyond_its_limit_trips_and_an_implausible_one_is_refused() {
         "{v}"
     );
     // The overspeed must last safety.joint_velocity_persist_ms (10 ms, five periods) before
-    // it trips; damping follows within two commands of that.
-    let (_, damp) = damping_after(&s, fast, t0);
+    // it trips; the next command damps.
+    let (first, damp) = damping_after(&s, fast, t0);
     assert!(
-        damp <= 7,
+        damp <= 5 + 1 + LATE_STATE_SLACK,
         "damping {damp} commands after the first fast state"
     );
+    assert_reaction_within_bound(&s, first, damp);
 
     // 1e6 rad/s is no measurement: refused, counted, a bad state.
     s.robot.set(Answer::Standing);
@@ -502,11 +510,21 @@ fn a_joint_velocity_beyond_its_limit_trips_and_an_implausible_one_is_refused() {
     s.robot.set(wild);
     let v = s.tripped("bad-state");
     assert!(v["link"]["bad_velocity"].as_u64().unwrap() > 0, "{v}");
-    let (_, damp) = damping_after(&s, wild, t1);
+    // Tripped on the first such state: the next command damps.
+    let (first, damp) = damping_after(&s, wild, t1);
     assert!(
-        damp <= 2,
+        damp <= 1 + LATE_STATE_SLACK,
         "damping {damp} commands after the first dq = 1e6"
     );
+    assert_reaction_within_bound(&s, first, damp);
+}
+
+/// The damping command `damp` commands after log entry `first` reached the robot within
+/// `REACTION_BOUND` of the faulty answer.
+fn assert_reaction_within_bound(s: &Service, first: usize, damp: usize) {
+    let log = s.robot.log();
+    let after = log[first + damp].at.duration_since(log[first].at);
+    assert!(after < REACTION_BOUND, "damping after {after:?}");
 }
 
 #[test]
@@ -580,12 +598,7 @@ fn a_run_of_bad_crc_frames_trips_bad_frame_at_once_not_silence() {
         damp <= 4,
         "damping {damp} commands after the first bad frame"
     );
-    let log = s.robot.log();
-    let after = log[first + damp].at.duration_since(t0.max(log[first].at));
-    assert!(
-        after < Duration::from_millis(100),
-        "damping after {after:?}"
-    );
+    assert_reaction_within_bound(&s, first, damp);
 }
 
 #[test]
