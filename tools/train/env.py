@@ -94,6 +94,8 @@ class EnvConfig:
     stair_risers: bool = False
     # what a level means, (level 1, top level); None: the legacy scale (T.Scale.legacy)
     stairs_m: tuple | None = None       # step height
+    # each stair tile's tread drawn from (lowest, highest), m; None: terrain.STEP_WIDTH (0.30)
+    stair_tread_m: tuple | None = None
     slope_deg: tuple | None = None      # incline of the slope tiles
     rough_m: tuple | None = None        # noise amplitude of the rough and rough-slope tiles
     # an episode placed on the flat row 0 of its column whatever its level (the level is left alone)
@@ -186,7 +188,8 @@ class AliengoEnv:
             self.scale = T.Scale(cfg.stairs_m or legacy.step_m, cfg.slope_deg or legacy.slope_deg,
                                  cfg.rough_m or legacy.rough_m)
             self.terrain = T.training_terrain(cfg.levels, cfg.columns, seed=cfg.terrain_seed, scale=self.scale,
-                                              border=cfg.border_m, risers=cfg.stair_risers)
+                                              border=cfg.border_m, risers=cfg.stair_risers,
+                                              treads=cfg.stair_tread_m)
         self.hmap = self.terrain.hmap
         # where a docking episode may be placed on a slope flank
         self.slope_cols = [i for i, k in enumerate(self.terrain.columns) if k in ("slope", "rough_slope")]

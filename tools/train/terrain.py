@@ -18,7 +18,7 @@ TILE = 8.0          # m, one curriculum tile
 BORDER = 18.0
 RES = 0.1           # m per height sample (hfield collisions cost ~4x more at 0.05)
 PLATFORM = 2.0      # m, flat square at the centre of sloped and stair tiles
-STEP_WIDTH = 0.30   # m
+STEP_WIDTH = 0.30   # m, a stair tile's tread unless the terrain draws one per tile
 
 # column types, HIMLoco's proportions over 10 columns ("rough": flat ground with noise)
 KINDS = ("flat", "slope", "rough_slope", "rough", "stairs_up", "stairs_down", "discrete")
@@ -72,12 +72,18 @@ def pyramid_slope(slope: float, n: int) -> np.ndarray:
     return slope * d
 
 
-def pyramid_stairs(step: float, n: int) -> np.ndarray:
+def stair_count(tread: float) -> int:
+    """Whole treads between a stair tile's border and its platform (a tread that does not divide
+    that run widens the platform's step)."""
+    return int(np.floor((TILE / 2.0 - PLATFORM / 2.0) / tread + 1e-9))
+
+
+def pyramid_stairs(step: float, n: int, tread: float = STEP_WIDTH) -> np.ndarray:
     """Concentric steps rising (step > 0) or falling (step < 0) towards a centre platform."""
     xx, yy = _tile_coords(n)
     r = np.maximum(np.abs(xx), np.abs(yy))
     d = np.clip(TILE / 2.0 - r, 0.0, TILE / 2.0 - PLATFORM / 2.0)
-    k = np.floor(d / STEP_WIDTH)
+    k = np.minimum(np.floor(d / tread + 1e-9), stair_count(tread))
     return step * k
 
 
@@ -143,9 +149,11 @@ def legacy_values(difficulty: float) -> dict:
 
 def tile(kind: str, difficulty: float, n: int, rng, values: dict | None = None) -> np.ndarray:
     """One tile at difficulty in [0, 1]; difficulty 0 is flat ground for every kind. values (from
-    Scale.at) gives the step, slope and noise; without it, the legacy scale of difficulty."""
+    Scale.at) gives the step, slope and noise, and may give a stair tread ("tread", m); without
+    it, the legacy scale of difficulty."""
     d = float(difficulty)
     v = values or legacy_values(d)
+    tread = v.get("tread", STEP_WIDTH)
     slope, step = v["slope"], v["step"]
     if kind == "slope":
         return pyramid_slope(slope if rng.random() < 0.5 else -slope, n)
@@ -154,9 +162,9 @@ def tile(kind: str, difficulty: float, n: int, rng, values: dict | None = None) 
     if kind == "rough":
         return rough(v["rough"], n, rng)
     if kind == "stairs_up":
-        return pyramid_stairs(-step, n)   # the robot starts on the low centre and climbs out
+        return pyramid_stairs(-step, n, tread)   # the robot starts on the low centre and climbs out
     if kind == "stairs_down":
-        return pyramid_stairs(step, n)    # the robot starts on the high centre and descends
+        return pyramid_stairs(step, n, tread)    # the robot starts on the high centre and descends
     if kind == "discrete":
         return discrete(0.05 + 0.15 * d if d > 0 else 0.0, n, rng)
     if kind == "flat":
@@ -164,29 +172,29 @@ def tile(kind: str, difficulty: float, n: int, rng, values: dict | None = None) 
     raise ValueError(f"unknown terrain kind {kind!r}")
 
 
-def stair_boxes(step: float, cx: float, cy: float, base: float = 0.0) -> np.ndarray:
+def stair_boxes(step: float, cx: float, cy: float, base: float = 0.0, tread: float = STEP_WIDTH) -> np.ndarray:
     """Solid boxes for one pyramid-stairs tile centred at (cx, cy), rows (x, y, z, half x, half y,
     half z): the same treads as pyramid_stairs, with vertical risers. step > 0 rises towards the
     centre (stairs down from the platform): stacked squares, one step thick each. step < 0 falls
     towards it (a pit, stairs up out of it): square rings, each from the pit's floor to its tread.
     base is the tile's height at its border."""
-    n_steps = int(round((TILE / 2.0 - PLATFORM / 2.0) / STEP_WIDTH))
+    n_steps = stair_count(tread)
     rows = []
     if step > 0:
         for j in range(1, n_steps + 1):
-            a = TILE / 2.0 - STEP_WIDTH * j
+            a = TILE / 2.0 - tread * j
             rows.append((cx, cy, base + step * (j - 0.5), a, a, step / 2.0))
     elif step < 0:
         floor = base + step * n_steps
         for j in range(n_steps):
-            a = TILE / 2.0 - STEP_WIDTH * j
-            b = a - STEP_WIDTH
+            a = TILE / 2.0 - tread * j
+            b = a - tread
             top = base + step * j
             hz = (top - floor) / 2.0
             z = floor + hz
             m = (a + b) / 2.0
-            rows += [(cx, cy + m, z, a, STEP_WIDTH / 2.0, hz), (cx, cy - m, z, a, STEP_WIDTH / 2.0, hz),
-                     (cx + m, cy, z, STEP_WIDTH / 2.0, b, hz), (cx - m, cy, z, STEP_WIDTH / 2.0, b, hz)]
+            rows += [(cx, cy + m, z, a, tread / 2.0, hz), (cx, cy - m, z, a, tread / 2.0, hz),
+                     (cx + m, cy, z, tread / 2.0, b, hz), (cx - m, cy, z, tread / 2.0, b, hz)]
     return np.array(rows, dtype=float).reshape(-1, 6)
 
 
@@ -199,6 +207,8 @@ class TrainingTerrain:
     # lowered to each tile's lowest tread) and the boxes; hmap keeps answering height queries
     collision: HeightMap | None = None
     boxes: np.ndarray | None = None
+    # tread of each stair tile [level, column], m (0 for other kinds)
+    treads: np.ndarray | None = None
 
     def tile_centre(self, level, col):
         """World (x, y) of the centre of tile (level, col); arrays allowed."""
@@ -207,14 +217,17 @@ class TrainingTerrain:
 
 def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: int = 0,
                      flat: bool = False, scale: Scale | None = None, border: float = BORDER,
-                     risers: bool = False) -> TrainingTerrain:
+                     risers: bool = False, treads: tuple | None = None) -> TrainingTerrain:
     """levels x len(columns) tiles of TILE m, x = level direction, y = column direction, with a
     flat border. Row (level) 0 is flat. flat=True gives one flat map of the same size. scale says
     what a level means (default: the legacy one); border the flat ground around the tiles (m).
     risers: the stair tiles collide as boxes with vertical risers (stair_boxes) instead of the
-    height field, whose 0.1 m samples make every riser a ramp."""
+    height field, whose 0.1 m samples make every riser a ramp. treads (lowest, highest), m: each
+    stair tile's tread drawn uniformly between them (from its own generator, so the other tiles
+    are the same as without); None: STEP_WIDTH everywhere."""
     columns = list(columns or TYPES_10)
     rng = np.random.default_rng(seed)
+    tread_rng = np.random.default_rng([seed, 1])
     n = int(round(TILE / RES))
     nb = int(round(border / RES))
     ny = len(columns) * n + 2 * nb + 1
@@ -222,11 +235,17 @@ def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: i
     h = np.zeros((ny, nx))
     hc = h.copy() if risers and not flat else None   # the ground MuJoCo collides with
     boxes = []
+    tile_treads = np.zeros((levels, len(columns)))
     if not flat:
         for lv in range(levels):
             d = lv / max(levels - 1, 1)
-            values = legacy_values(d) if scale is None else scale.at(lv, levels)
+            level_values = legacy_values(d) if scale is None else scale.at(lv, levels)
             for ci, kind in enumerate(columns):
+                values = dict(level_values)
+                if treads is not None and kind in ("stairs_up", "stairs_down"):
+                    values["tread"] = float(tread_rng.uniform(*treads))
+                if kind in ("stairs_up", "stairs_down"):
+                    tile_treads[lv, ci] = values.get("tread", STEP_WIDTH)
                 block = (slice(nb + ci * n, nb + (ci + 1) * n), slice(nb + lv * n, nb + (lv + 1) * n))
                 h[block] = tile(kind, d, n, rng, values)
                 if hc is not None:
@@ -234,16 +253,18 @@ def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: i
                 if hc is None or kind not in ("stairs_up", "stairs_down") or values["step"] <= 0.0:
                     continue
                 step = values["step"] if kind == "stairs_down" else -values["step"]
-                boxes.append(stair_boxes(step, lv * TILE + TILE / 2.0, ci * TILE + TILE / 2.0))
+                boxes.append(stair_boxes(step, lv * TILE + TILE / 2.0, ci * TILE + TILE / 2.0,
+                                         tread=values.get("tread", STEP_WIDTH)))
                 # under the boxes; the tile's outermost samples keep the border's height, so the
                 # height field's drop to the floor lies under the outer ring, not beside it
                 inner = (slice(block[0].start + 1, block[0].stop - 1), slice(block[1].start + 1, block[1].stop - 1))
                 hc[inner] = h[block].min()
     hmap = HeightMap(h, x0=-border, y0=-border, res=RES)
     if hc is None:
-        return TrainingTerrain(hmap, levels, columns)
+        return TrainingTerrain(hmap, levels, columns, treads=tile_treads)
     collision = HeightMap(hc, x0=-border, y0=-border, res=RES)
-    return TrainingTerrain(hmap, levels, columns, collision, np.concatenate(boxes) if boxes else None)
+    return TrainingTerrain(hmap, levels, columns, collision, np.concatenate(boxes) if boxes else None,
+                           tile_treads)
 
 
 # ----------------------------------------------------------------------------- evaluation tracks

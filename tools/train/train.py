@@ -312,12 +312,13 @@ class Runner:
 ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max_level", "dock_start_prob",
                "slope_walk_prob", "stand_prob", "turn_prob", "flat_prob", "terrain_cmd_prob", "flank_cmd_prob",
                "flank_stop_prob",
-               "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns")
+               "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns",
+               "stair_tread_m")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel", "stand_air",
                   "dock_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits")
 
 
-PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m")
+PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m", "stair_tread_m")
 FLAG_OPTIONS = ("trip_joint_speed", "stair_risers")   # given without a value: on
 
 
@@ -404,6 +405,8 @@ def parser() -> argparse.ArgumentParser:
                     help="terrain type of each curriculum column (default: HIMLoco's proportions)")
     ap.add_argument("--stairs-m", type=float, nargs=2, default=None, metavar=("FIRST", "TOP"),
                     help="step height at level 1 and at the top level (default: 0.2 x level / top)")
+    ap.add_argument("--stair-tread-m", type=float, nargs=2, default=None, metavar=("LOWEST", "HIGHEST"),
+                    help="each stair tile's tread drawn uniformly in this range (default: 0.30 m on every tile)")
     ap.add_argument("--slope-deg", type=float, nargs=2, default=None, metavar=("FIRST", "TOP"),
                     help="incline of the slope tiles at level 1 and at the top level (default: rise 0.6 x level / top)")
     ap.add_argument("--rough-m", type=float, nargs=2, default=None, metavar=("FIRST", "TOP"),

@@ -589,6 +589,37 @@ def test_stair_risers_are_vertical_and_the_treads_where_the_height_map_says():
     assert tt.hmap.heights[slope_rows].max() > 0.1
 
 
+def test_stair_treads_drawn_per_tile_are_where_the_risers_are():
+    """--stair-tread-m: each stair tile has its own tread in the range; the collision ground has its
+    risers a whole step high at that tile's multiples of the tread (and none mid-tread), the height
+    map agrees mid-tread, and the slope tiles are the same as without the option."""
+    kw = dict(num_envs=2, num_models=1, terrain="curriculum", levels=4, columns=["slope", "stairs_up", "stairs_down"],
+              randomise=False, stairs_m=(0.05, 0.20), slope_deg=(3.0, 25.0), stair_risers=True)
+    env = AliengoEnv(EnvConfig(stair_tread_m=(0.25, 0.45), **kw), seed=0, nthread=1)
+    plain = AliengoEnv(EnvConfig(**kw), seed=0, nthread=1)
+    treads = env.terrain.treads[1:, 1:]
+    assert ((treads >= 0.25) & (treads <= 0.45)).all() and np.ptp(treads) > 0.02, treads
+    assert (plain.terrain.treads[1:, 1:] == T.STEP_WIDTH).all() and (env.terrain.treads[:, 0] == 0).all()
+    n, nb = int(round(T.TILE / T.RES)), int(round(T.BORDER / T.RES))
+    np.testing.assert_array_equal(env.hmap.heights[nb:nb + n], plain.hmap.heights[nb:nb + n])
+    m, d = env.models[0], mujoco.MjData(env.models[0])
+    mujoco.mj_forward(m, d)
+    for lv in (1, 3):
+        for col in (1, 2):
+            tread = env.terrain.treads[lv, col]
+            step = float(env.scale.at(lv, 4)["step"])
+            cx, cy = env.terrain.tile_centre(lv, col)
+            for j in (1, 2, 4):                 # the riser into ring j, on the -x side
+                xr = cx - T.TILE / 2 + tread * j
+                jump = abs(_ground_z(m, d, xr + 0.01, cy + 0.31) - _ground_z(m, d, xr - 0.01, cy + 0.31))
+                assert abs(jump - step) < 1e-3, (lv, col, j, tread, jump)
+                xm = xr + tread / 2             # mid-tread: flat, at the height map's height
+                flat = abs(_ground_z(m, d, xm + 0.05, cy + 0.31) - _ground_z(m, d, xm - 0.05, cy + 0.31))
+                assert flat < 1e-6, (lv, col, j, flat)
+                want = float(env.hmap.height_at(np.array([xm]), np.array([cy + 0.31]))[0])
+                assert abs(_ground_z(m, d, xm, cy + 0.31) - want) < 1e-3, (lv, col, j)
+
+
 def test_terrain_scale_says_what_a_level_is():
     """Stairs from 5 cm at level 1 to 20 cm at the top, slopes to 25 degrees, rough ground with
     its noise amplitude; level 0 flat; without a scale, the legacy one (0.20 m x level / top)."""
