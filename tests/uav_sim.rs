@@ -22,11 +22,24 @@ struct Run {
     phases: Vec<(f64, Phase)>,
     aborts: Vec<Abort>,
     seconds: f64,
+    /// (t, the UAV's height above the ground), s and m, at 50 Hz.
+    heights: Vec<(f64, f64)>,
 }
 
 /// Flies for at most `limit_s` of simulated time over the lying robot (a still plate), whose
 /// docking status reports `mode`.
 fn fly(law: LawKind, start: (f64, f64), seed: u64, limit_s: f64, mode: RobotMode) -> Run {
+    fly_with(law, start, seed, limit_s, &|_| (mode, false))
+}
+
+/// As [`fly`], the status at simulated time t saying `status(t)`: (mode, held by the operator).
+fn fly_with(
+    law: LawKind,
+    start: (f64, f64),
+    seed: u64,
+    limit_s: f64,
+    status: &dyn Fn(f64) -> (RobotMode, bool),
+) -> Run {
     let cfg = PlantConfig {
         gyro_noise_std_radps: 0.0,
         ..PlantConfig::default()
@@ -49,6 +62,7 @@ fn fly(law: LawKind, start: (f64, f64), seed: u64, limit_s: f64, mode: RobotMode
     let mut last_phase = None;
     let mut aborts = Vec::new();
     let mut seconds = limit_s;
+    let mut heights = Vec::new();
     for k in 0..steps {
         let t_s = k as f64 * dt;
         let now = T0_NS + (t_s * 1e9) as u64;
@@ -75,7 +89,9 @@ fn fly(law: LawKind, start: (f64, f64), seed: u64, limit_s: f64, mode: RobotMode
             }
         }
         // himha's side at 50 Hz: the trunk's Imu, its (zero) velocity, a docking status.
+        let (mode, held) = status(t_s);
         if k % 20 == 0 {
+            heights.push((t_s, truth.pos_m[2]));
             let r = plant.truth().unwrap();
             pilot.on_robot_imu(now, r.quat_wxyz, r.ang_vel_body_radps);
             pilot.on_robot_velocity(now, r.vel_body_mps);
@@ -84,6 +100,7 @@ fn fly(law: LawKind, start: (f64, f64), seed: u64, limit_s: f64, mode: RobotMode
                 service: true,
                 mode,
                 docking: mode == RobotMode::Docking,
+                held_by_operator: held,
             });
         }
         if k % 4 == 0 {
@@ -115,6 +132,7 @@ fn fly(law: LawKind, start: (f64, f64), seed: u64, limit_s: f64, mode: RobotMode
         phases,
         aborts: aborts.iter().filter_map(|a| a.1).collect(),
         seconds,
+        heights,
     }
 }
 
@@ -177,4 +195,42 @@ fn no_landing_on_a_robot_whose_operator_holds_it_off() {
         "{:?}",
         r.aborts
     );
+}
+
+#[test]
+fn while_the_operator_holds_the_robot_the_uav_waits_high_and_lands_once_released() {
+    // The operator stands the robot for the first 20 s (its status: not docking, held); then
+    // walks it and the UAV's request is granted (docking).
+    let release_s = 20.0;
+    let r = fly_with(LawKind::NftsmcBf, (-1.5, 1.0), 1, 60.0, &|t| {
+        if t < release_s {
+            (RobotMode::Moving, true)
+        } else {
+            (RobotMode::Docking, false)
+        }
+    });
+    // Over the plate from 10 s on, held: never down to the tracking height (0.8 m above the
+    // plate) but waiting at the acquisition height (1.5 m above it).
+    let lowest = r
+        .heights
+        .iter()
+        .filter(|(t, _)| (10.0..release_s).contains(t))
+        .map(|h| h.1)
+        .fold(f64::INFINITY, f64::min);
+    println!(
+        "{:?} after {:.1} s, phases {:?}, lowest from 10 s while held {lowest:.2} m",
+        r.verdict, r.seconds, r.phases
+    );
+    assert!(
+        lowest > 1.5,
+        "the UAV came down to {lowest:.2} m while held"
+    );
+    assert!(
+        r.phases
+            .iter()
+            .all(|&(t, p)| t >= release_s || p == Phase::Acquisition),
+        "{:?}",
+        r.phases
+    );
+    assert_eq!(r.verdict, Verdict::Landed, "{:?}", r.judge);
 }

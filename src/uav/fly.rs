@@ -236,6 +236,7 @@ pub fn fly(o: &FlyOptions, stop: &dyn Fn() -> bool) -> Result<FlyReport, FlyErro
                         service: st.service,
                         mode: RobotMode::from_name(&st.mode),
                         docking: st.docking,
+                        held_by_operator: st.held_by_operator,
                     });
                     if started.is_none() && matches!(st.mode.as_str(), "Locomotion" | "Docking") {
                         started = Some((now, now_ns));

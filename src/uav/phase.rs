@@ -63,6 +63,9 @@ pub struct PhaseParams {
     /// while the UAV waits in acquisition: it gives up rather than hover until its battery
     /// runs out, s.
     pub robot_down_give_up_s: f64,
+    /// A robot whose operator holds it (docking refused until they release it) this long while
+    /// the UAV waits in acquisition: it gives up, s.
+    pub robot_held_give_up_s: f64,
     /// The land detector: the descent setpoint below the gear and the vertical speed relative
     /// to the plate under `touchdown_speed_mps` for `touchdown_hold_s`.
     pub touchdown_speed_mps: f64,
@@ -94,6 +97,9 @@ pub struct PhaseInputs {
     /// ... and is docking: the UAV's request was granted and nobody ended it. A landing starts
     /// and goes on only on a docking robot, slowed to the docking limits.
     pub robot_docking: bool,
+    /// The robot's operator holds it (its `stand`, `dock off`, ...): docking requests are
+    /// refused until the operator releases it. The UAV waits at the acquisition height.
+    pub robot_held: bool,
 }
 
 /// One change, for logs and the report.
@@ -116,6 +122,8 @@ pub struct PhaseMachine {
     robot_seen_up: bool,
     /// Since when the robot has been down, once seen up.
     robot_down_since_s: Option<f64>,
+    /// Since when the robot, up, has been held by its operator.
+    robot_held_since_s: Option<f64>,
     pub transitions: Vec<Transition>,
 }
 
@@ -130,6 +138,7 @@ impl PhaseMachine {
             quiet_since_s: None,
             robot_seen_up: false,
             robot_down_since_s: None,
+            robot_held_since_s: None,
             transitions: vec![Transition {
                 t_s,
                 to: Phase::Acquisition,
@@ -200,20 +209,35 @@ impl PhaseMachine {
             self.robot_down_since_s.get_or_insert(t);
         }
         let down_for_s = self.robot_down_since_s.map_or(0.0, |s| t - s);
+        if i.robot_ok && i.robot_held {
+            self.robot_held_since_s.get_or_insert(t);
+        } else {
+            self.robot_held_since_s = None;
+        }
+        let held_for_s = self.robot_held_since_s.map_or(0.0, |s| t - s);
         match self.phase {
             // A robot that went down and stayed down is not coming back soon.
             Phase::Acquisition if down_for_s >= p.robot_down_give_up_s => {
                 Some(self.go(t, Phase::GaveUp, Some(Abort::RobotTrip)))
             }
-            // Tracking starts over the plate, well inside the barrier.
+            Phase::Acquisition if held_for_s >= p.robot_held_give_up_s => {
+                Some(self.go(t, Phase::GaveUp, Some(Abort::DockingRefused)))
+            }
+            // Tracking starts over the plate, well inside the barrier, on a robot whose
+            // operator lets it dock.
             Phase::Acquisition => (i.recent_detections >= p.acquire_detections
                 && i.robot_ok
+                && !i.robot_held
                 && i.horizontal_error_m
                     .is_some_and(|e| e < ENTER_FRACTION * p.d_s_m))
             .then(|| self.go(t, Phase::Tracking, None)),
             Phase::Tracking => {
                 if !i.robot_ok {
                     Some(self.abort(t, Abort::RobotTrip))
+                } else if i.robot_held {
+                    // The operator's decision, not a failed attempt: back to the acquisition
+                    // height at once, no retry spent.
+                    Some(self.go(t, Phase::Acquisition, Some(Abort::DockingRefused)))
                 } else if marker_lost {
                     Some(self.abort(t, Abort::MarkerLost))
                 } else if outside {
@@ -283,6 +307,7 @@ mod tests {
             sp_timeout_s: 10.0,
             max_retries: 1,
             robot_down_give_up_s: 5.0,
+            robot_held_give_up_s: 20.0,
             touchdown_speed_mps: 0.1,
             touchdown_hold_s: 0.2,
             rest_height_m: 0.112,
@@ -312,6 +337,7 @@ mod tests {
             safety_period: false,
             robot_ok: true,
             robot_docking: true,
+            robot_held: false,
         }
     }
 
@@ -466,6 +492,37 @@ mod tests {
             (Phase::Acquisition, Some(Abort::DockingEnded))
         );
         assert_eq!(m.height_setpoint_m(14.1), 1.5);
+    }
+
+    #[test]
+    fn a_held_robot_is_waited_for_at_the_acquisition_height_without_spending_retries() {
+        let mut m = PhaseMachine::new(params(), 0.0);
+        let held = PhaseInputs {
+            robot_held: true,
+            robot_docking: false,
+            ..seen(1.0)
+        };
+        // Over the plate, but its operator holds it: no tracking.
+        assert_eq!(m.update(&held), None);
+        assert_eq!(m.update(&held.at(15.0)), None);
+        assert_eq!(m.height_setpoint_m(15.0), 1.5);
+        // Released: tracking. Held again: back up at once, and no retry spent (one allowed).
+        assert_eq!(m.update(&seen(16.0)).unwrap().to, Phase::Tracking);
+        let tr = m.update(&held.at(17.0)).unwrap();
+        assert_eq!(
+            (tr.to, tr.abort),
+            (Phase::Acquisition, Some(Abort::DockingRefused))
+        );
+        assert_eq!(m.retries(), 0);
+        assert_eq!(m.update(&seen(18.0)).unwrap().to, Phase::Tracking);
+        m.update(&held.at(18.5));
+        // Held for robot_held_give_up_s (20 s) in acquisition: it gives up.
+        assert_eq!(m.update(&held.at(38.0)), None);
+        let tr = m.update(&held.at(38.6)).unwrap();
+        assert_eq!(
+            (tr.to, tr.abort),
+            (Phase::GaveUp, Some(Abort::DockingRefused))
+        );
     }
 
     #[test]

@@ -81,6 +81,8 @@ impl PilotParams {
                 sp_timeout_s: 20.0,
                 max_retries: 3,
                 robot_down_give_up_s: 15.0,
+                // An operator's hold is a decision, not a fault: a minute before going home.
+                robot_held_give_up_s: 60.0,
                 touchdown_speed_mps: 0.1,
                 touchdown_hold_s: 0.2,
                 rest_height_m: iris::REST_HEIGHT_M,
@@ -116,6 +118,8 @@ pub struct RobotStatus {
     pub mode: RobotMode,
     /// D = 1 in the policy input (held at 0 by the `--hold-d0` ablation even while docking).
     pub docking: bool,
+    /// The operator holds the robot: docking requests are refused until they release it.
+    pub held_by_operator: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -359,6 +363,7 @@ impl Pilot {
             safety_period: safety.both(),
             robot_ok,
             robot_docking: robot_ok && self.status.mode == RobotMode::Docking,
+            robot_held: self.status.held_by_operator,
         };
         let transition = machine.update(&inputs);
         let phase = machine.phase();
