@@ -535,22 +535,17 @@ impl<E: PolicyEngine> Controller<E> {
         let req = env.request;
         let refused = self.admit(env).and_then(|()| self.handle(req, input)).err();
         if env.source == Source::Operator {
-            match req {
+            let holds = match req {
                 // The operator's last word wins: a stop holds the robot whatever its outcome.
-                Request::Stand | Request::Sit | Request::Damp | Request::Clear => {
-                    self.uav_held = true;
-                    self.operator_at_ns = self.now_ns;
-                }
+                Request::Stand | Request::Sit | Request::Damp | Request::Clear => Some(true),
                 // So does the operator's end to docking: the UAV's next renewal must not undo it.
-                Request::DockOff if refused.is_none() => {
-                    self.uav_held = true;
-                    self.operator_at_ns = self.now_ns;
-                }
-                Request::Walk { .. } | Request::DockOn { .. } if refused.is_none() => {
-                    self.uav_held = false;
-                    self.operator_at_ns = self.now_ns;
-                }
-                _ => {}
+                Request::DockOff if refused.is_none() => Some(true),
+                Request::Walk { .. } | Request::DockOn { .. } if refused.is_none() => Some(false),
+                _ => None,
+            };
+            if let Some(held) = holds {
+                self.uav_held = held;
+                self.operator_at_ns = self.now_ns;
             }
         }
         Reply {
