@@ -323,24 +323,27 @@ def eval_table1(net, out: Path, runs=32, max_s=140.0):
     return res
 
 
-def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type=16, nthread=1, source=None):
+def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type=16, nthread=1, source=None,
+                 tread_m: float = T.STEP_WIDTH):
     """The terrain curriculum's rule at fixed levels: per terrain type of the run's curriculum
     (its columns and scale from run_cfg, a config.json "env"), per_type robots start on the tile
     of each level, each walks one whole episode forward along a heading (the --terrain-cmd-prob
     episodes, D = 0, vx 0.3-1.0), and the rule says up, down or stay. A type "passes" a level when
-    at least half of its robots would move up."""
+    at least half of its robots would move up. Every stair tile has the tread tread_m, whatever
+    treads the run drew (so that probes of different runs compare)."""
     kinds = list(dict.fromkeys(run_cfg.get("columns") or T.TYPES_10))
     n = per_type * len(kinds)
     risers = bool(run_cfg.get("stair_risers", False))
     # source: the run config the curriculum came from (None: EnvConfig's defaults)
-    res = {"levels": {}, "per_type": per_type, "stair_risers": risers, "run_config": source, **SUPERVISOR}
+    res = {"levels": {}, "per_type": per_type, "stair_risers": risers, "stair_tread_m": tread_m, "run_config": source,
+           **SUPERVISOR}
     for lv in levels:
         cfg = EnvConfig(num_envs=n, num_models=1, terrain="curriculum", levels=int(run_cfg.get("levels", 10)),
                         columns=kinds, stairs_m=run_cfg.get("stairs_m"), slope_deg=run_cfg.get("slope_deg"),
                         rough_m=run_cfg.get("rough_m"), terrain_cmd_prob=1.0, dock_episode_prob=0.0,
                         dock_episode_prob_early=0.0, stand_prob=0.0, noise_level=0.0, max_delay_steps=1,
                         push_interval_s=1e9, force_max=0.0, randomise=False, default_start_prob=1.0,
-                        stair_risers=risers, **SUPERVISOR)
+                        stair_risers=risers, stair_tread_m=(tread_m, tread_m), **SUPERVISOR)
         env = AliengoEnv(cfg, seed=lv, nthread=nthread)
         env.cmd_progress, env.terrain_unlocked, env.max_level = 1.0, True, cfg.levels - 1
         env.col[:] = np.repeat(np.arange(len(kinds)), per_type)
@@ -391,6 +394,8 @@ def main(argv=None) -> int:
                     help="the run's config.json for the terrain probe (default: beside the checkpoint)")
     ap.add_argument("--stair-risers", action="store_true",
                     help="the terrain probe's stair tiles with vertical risers, whatever the run used")
+    ap.add_argument("--stair-tread-m", type=float, default=T.STEP_WIDTH,
+                    help="the terrain probe's stair tread, m (`himha sim`'s stairs: 0.40)")
     ap.add_argument("--speed-trips", action="store_true",
                     help="a joint beyond the deployment's speed limit for 10 ms ends a run as a fall")
     args = ap.parse_args(argv)
@@ -421,7 +426,8 @@ def main(argv=None) -> int:
             run_cfg, source = {}, None
         if args.stair_risers:
             run_cfg["stair_risers"] = True
-        eval_terrain(net, args.out, run_cfg, args.levels, args.per_type, args.threads, source)
+        eval_terrain(net, args.out, run_cfg, args.levels, args.per_type, args.threads, source=source,
+                     tread_m=args.stair_tread_m)
     return 0
 
 

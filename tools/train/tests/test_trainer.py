@@ -892,7 +892,7 @@ def test_terrain_probe_judges_whole_episodes_per_type(tmp_path):
         assert row[kind]["runs"] == 2 and 0 <= row[kind]["up"] + row[kind]["down"] <= 1
     assert set(res["highest_passed"]) == {"rough", "stairs_up"}
     saved = json.loads((tmp_path / "terrain.json").read_text())
-    assert saved["per_type"] == 2 and saved["run_config"] is None
+    assert saved["per_type"] == 2 and saved["run_config"] is None and saved["stair_tread_m"] == T.STEP_WIDTH
 
 
 def test_terrain_probe_says_which_run_config_its_levels_come_from(tmp_path, monkeypatch, capsys):
@@ -902,14 +902,14 @@ def test_terrain_probe_says_which_run_config_its_levels_come_from(tmp_path, monk
     runner = Runner(_small_env(), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
     ck = runner.save(tmp_path / "model_0.pt")
     seen = {}
-    monkeypatch.setattr(V, "eval_terrain", lambda net, out, run_cfg, *a: seen.update(cfg=run_cfg, source=a[-1]))
+    monkeypatch.setattr(V, "eval_terrain", lambda net, out, run_cfg, *a, **kw: seen.update(cfg=run_cfg, **kw))
     V.main(["terrain", str(ck), "--out", str(tmp_path / "a")])
-    assert seen == {"cfg": {}, "source": None}
+    assert seen == {"cfg": {}, "source": None, "tread_m": T.STEP_WIDTH}
     assert "default curriculum" in capsys.readouterr().err
     cfg = tmp_path / "run.json"
     cfg.write_text(json.dumps({"env": {"columns": ["rough"], "stairs_m": [0.05, 0.2]}}))
-    V.main(["terrain", str(ck), "--out", str(tmp_path / "b"), "--run-config", str(cfg)])
-    assert seen == {"cfg": {"columns": ["rough"], "stairs_m": [0.05, 0.2]}, "source": str(cfg)}
+    V.main(["terrain", str(ck), "--out", str(tmp_path / "b"), "--run-config", str(cfg), "--stair-tread-m", "0.4"])
+    assert seen == {"cfg": {"columns": ["rough"], "stairs_m": [0.05, 0.2]}, "source": str(cfg), "tread_m": 0.4}
     assert capsys.readouterr().err == ""
 
 
