@@ -172,10 +172,14 @@ def eval_walk(net, out: Path, n=8, secs=20.0):
     return res
 
 
+def slope_env(n: int, deg: float) -> AliengoEnv:
+    """n robots on flat ground 0.7 m before the foot of a `deg` degree slope (Fig. 5's map)."""
+    return eval_env(n, T.fig5_terrain("slope", deg), spawn_xy=(0.8, 0.0))   # the slope starts at x = 1.5 m
+
+
 def eval_slope(net, out: Path, n=8, deg=15.0):
     """Walk up a slope of `deg` degrees; D = 1 from 6 s to 12 s at the docking speed limit (0.3 m/s)."""
-    hmap = T.fig5_terrain("slope", deg)
-    env = eval_env(n, hmap, spawn_xy=(0.8, 0.0))   # the slope starts at x = 1.5 m
+    env = slope_env(n, deg)
     t_on, t_off = int(6 / 0.02), int(12 / 0.02)
 
     def sched(t, e):
@@ -208,8 +212,7 @@ def eval_slope_stand(net, out: Path, n=8, deg=15.0, walk_s=12.0, stand_s=25.0):
     """`himha sim`'s slope_dock schedule: walk up at 0.3 m/s for walk_s seconds (D = 1 from 4 s to
     8 s), then a zero command for stand_s seconds. A landing needs the platform to stay where it
     stopped: how fast the trunk still moves from 5 s after the stop, and how far it went."""
-    hmap = T.fig5_terrain("slope", deg)
-    env = eval_env(n, hmap, spawn_xy=(0.8, 0.0))
+    env = slope_env(n, deg)
     stop = int(walk_s / 0.02)
 
     def sched(t, e):
