@@ -177,8 +177,9 @@ fn every_tracking_law_lands_on_the_still_plate() {
 
 #[test]
 fn no_landing_on_a_robot_whose_operator_holds_it_off() {
-    // The robot stands but never grants docking (the operator's `stand` or `dock off`): the
-    // UAV tracks above the calm plate, never descends, and its tracking times out as refused.
+    // The robot stands but never grants docking, and its status does not say it is held (a
+    // robot that cannot dock, or a himha without `held_by_operator`): the UAV tracks above the
+    // calm plate, never descends, and its tracking times out as refused.
     let r = fly(LawKind::NftsmcBf, (-1.5, 1.0), 1, 32.0, RobotMode::Moving);
     println!(
         "{:?} after {:.1} s, phases {:?}",
@@ -209,8 +210,8 @@ fn while_the_operator_holds_the_robot_the_uav_waits_high_and_lands_once_released
             (RobotMode::Docking, false)
         }
     });
-    // Over the plate from 10 s on, held: never down to the tracking height (0.8 m above the
-    // plate) but waiting at the acquisition height (1.5 m above it).
+    // Over the plate from 10 s on, held: it waits at the acquisition height (1.5 m above the
+    // plate, itself 0.1-0.2 m above the ground), never down at the tracking height (0.8 m).
     let lowest = r
         .heights
         .iter()
