@@ -83,8 +83,7 @@ def pyramid_stairs(step: float, n: int, tread: float = STEP_WIDTH) -> np.ndarray
     xx, yy = _tile_coords(n)
     r = np.maximum(np.abs(xx), np.abs(yy))
     d = np.clip(TILE / 2.0 - r, 0.0, TILE / 2.0 - PLATFORM / 2.0)
-    k = np.minimum(np.floor(d / tread + 1e-9), stair_count(tread))
-    return step * k
+    return step * np.floor(d / tread + 1e-9)   # at most stair_count(tread): d stops at the platform
 
 
 def rough(amplitude: float, n: int, rng) -> np.ndarray:
@@ -241,20 +240,19 @@ def training_terrain(levels: int = 10, columns: list[str] | None = None, seed: i
             d = lv / max(levels - 1, 1)
             level_values = legacy_values(d) if scale is None else scale.at(lv, levels)
             for ci, kind in enumerate(columns):
-                values = dict(level_values)
-                if treads is not None and kind in ("stairs_up", "stairs_down"):
-                    values["tread"] = float(tread_rng.uniform(*treads))
-                if kind in ("stairs_up", "stairs_down"):
-                    tile_treads[lv, ci] = values.get("tread", STEP_WIDTH)
+                stairs = kind in ("stairs_up", "stairs_down")
+                tread = float(tread_rng.uniform(*treads)) if stairs and treads is not None else STEP_WIDTH
+                values = {**level_values, "tread": tread}
+                if stairs:
+                    tile_treads[lv, ci] = tread
                 block = (slice(nb + ci * n, nb + (ci + 1) * n), slice(nb + lv * n, nb + (lv + 1) * n))
                 h[block] = tile(kind, d, n, rng, values)
                 if hc is not None:
                     hc[block] = h[block]
-                if hc is None or kind not in ("stairs_up", "stairs_down") or values["step"] <= 0.0:
+                if hc is None or not stairs or values["step"] <= 0.0:
                     continue
                 step = values["step"] if kind == "stairs_down" else -values["step"]
-                boxes.append(stair_boxes(step, lv * TILE + TILE / 2.0, ci * TILE + TILE / 2.0,
-                                         tread=values.get("tread", STEP_WIDTH)))
+                boxes.append(stair_boxes(step, lv * TILE + TILE / 2.0, ci * TILE + TILE / 2.0, tread=tread))
                 # under the boxes; the tile's outermost samples keep the border's height, so the
                 # height field's drop to the floor lies under the outer ring, not beside it
                 inner = (slice(block[0].start + 1, block[0].stop - 1), slice(block[1].start + 1, block[1].stop - 1))
