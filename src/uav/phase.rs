@@ -202,19 +202,13 @@ impl PhaseMachine {
         let t = i.t_s;
         let marker_lost = i.marker_age_s.is_none_or(|a| a > p.marker_lost_s);
         let outside = i.horizontal_error_m.is_some_and(|e| e >= p.d_s_m);
-        if i.robot_ok {
-            self.robot_seen_up = true;
-            self.robot_down_since_s = None;
-        } else if self.robot_seen_up {
-            self.robot_down_since_s.get_or_insert(t);
-        }
-        let down_for_s = self.robot_down_since_s.map_or(0.0, |s| t - s);
-        if i.robot_ok && i.robot_held {
-            self.robot_held_since_s.get_or_insert(t);
-        } else {
-            self.robot_held_since_s = None;
-        }
-        let held_for_s = self.robot_held_since_s.map_or(0.0, |s| t - s);
+        self.robot_seen_up |= i.robot_ok;
+        let down_for_s = lasting(
+            !i.robot_ok && self.robot_seen_up,
+            &mut self.robot_down_since_s,
+            t,
+        );
+        let held_for_s = lasting(i.robot_ok && i.robot_held, &mut self.robot_held_since_s, t);
         match self.phase {
             // A robot that went down and stayed down is not coming back soon.
             Phase::Acquisition if down_for_s >= p.robot_down_give_up_s => {
@@ -289,6 +283,16 @@ impl PhaseMachine {
             Phase::Landed | Phase::GaveUp => None,
         }
     }
+}
+
+/// How long `now` has held without a break up to `t_s` (0 when it does not hold), with `since`
+/// the time it began.
+fn lasting(now: bool, since: &mut Option<f64>, t_s: f64) -> f64 {
+    if !now {
+        *since = None;
+        return 0.0;
+    }
+    t_s - *since.get_or_insert(t_s)
 }
 
 #[cfg(test)]
