@@ -61,6 +61,10 @@ class RewardWeights:
     # D = 1: |v_cmd_xy - v_xy|, linear: at the docking speeds the exponential tracking reward is
     # nearly flat (0.08 m/s short of 0.3 costs 4 % of it), so levelling by slowing down paid
     dock_track: float = 0.0
+    # turning in place (no horizontal command, a yaw one), either D: |w_cmd - w_z|, linear. A
+    # strong stand_air (-1.5) took turning in place within 400 iterations every time: the
+    # exponential yaw reward barely pulls a robot that stands still out of its standing gait
+    turn_track: float = 0.0
     # D = 0 orientation prior against the terrain plane under the robot, not against gravity: a
     # walking robot's trunk follows the slope and only D = 1 asks for a level one
     follow_terrain: float = 0.0
@@ -728,6 +732,8 @@ class AliengoEnv:
         t["stand_vel"] = w.stand_vel * np.linalg.norm(q["vel_b"][:, :2], axis=1) * ~moving
         t["stand_air"] = w.stand_air * np.sum(~contact, 1) * ~moving
         t["dock_track"] = w.dock_track * np.sqrt(lin_err) * (d > 0.5)
+        turning = (np.linalg.norm(cmd[:, :2], axis=1) <= 0.05) & (np.abs(cmd[:, 2]) > 0.1)
+        t["turn_track"] = w.turn_track * np.sqrt(yaw_err) * turning
         t = {k: v * dt for k, v in t.items()}
         self._lin_err = lin_err
         return sum(t.values()), t

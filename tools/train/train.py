@@ -315,7 +315,7 @@ ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max
                "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns",
                "stair_tread_m")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel", "stand_air",
-                  "dock_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits")
+                  "dock_track", "turn_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits")
 
 
 PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m", "stair_tread_m")
@@ -385,6 +385,9 @@ def parser() -> argparse.ArgumentParser:
                     help="weight of the penalty per foot in the air at a zero command, either D (negative)")
     ap.add_argument("--dock-track", type=float, default=None,
                     help="weight of the D = 1 penalty on the horizontal speed error, linear (negative)")
+    ap.add_argument("--turn-track", type=float, default=None,
+                    help="weight of the penalty on the yaw rate error when turning in place, linear, either D"
+                         " (negative)")
     ap.add_argument("--feet-swing-height", type=float, default=None,
                     help="weight of the penalty on a swinging foot's height error above the terrain (negative)")
     ap.add_argument("--feet-swing-apex", type=float, default=None,

@@ -364,6 +364,21 @@ def test_docking_pays_for_its_speed_error_linearly():
     assert np.allclose(terms["dock_track"], [-0.2 * env.dt, 0.0, 0.0])
 
 
+def test_turning_in_place_pays_for_its_yaw_rate_error_linearly():
+    """A robot told to turn in place at 0.5 rad/s that stands still pays 0.5 x the weight, with
+    either D; one that turns at the command pays nothing, nor does a walking one."""
+    cfg = EnvConfig(num_envs=4, num_models=1, terrain="flat", randomise=False, default_start_prob=1.0)
+    cfg.rewards.turn_track = -2.0
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    q = env._quantities()
+    omega = np.zeros((4, 3))
+    omega[:, 2] = [0.0, 0.0, 0.5, 0.0]
+    env.commands[:] = [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0.5], [0.5, 0, 0.5]]
+    env.docking[:] = [0.0, 1.0, 0.0, 0.0]
+    terms = env._rewards(dict(q, omega_b=omega))[1]
+    assert np.allclose(terms["turn_track"], [-1.0 * env.dt, -1.0 * env.dt, 0.0, 0.0])
+
+
 def test_a_swinging_foot_pays_for_its_height_error_above_the_terrain_under_it():
     """A foot in the air at the target height above the ground under it pays nothing, one lower
     pays its squared shortfall, over a step as on flat ground; feet in contact and robots without
