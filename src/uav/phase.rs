@@ -32,9 +32,12 @@ pub enum Abort {
     FovViolated,
     SafetyPeriodTimeout,
     RobotTrip,
-    /// Tracking timed out and the robot never reported docking: its operator holds it, or it
-    /// cannot dock.
+    /// Tracking timed out and the robot never reported docking, though its status did not say
+    /// its operator holds it: it cannot dock. A retry is spent.
     DockingRefused,
+    /// The robot's status says its operator holds it: tracking stops at once without a retry
+    /// spent, and the UAV gives up after [`PhaseParams::robot_held_give_up_s`] of it.
+    OperatorHeld,
     /// Docking ended under the descending UAV (the operator's `dock off`, or the robot's own).
     DockingEnded,
 }
@@ -215,7 +218,7 @@ impl PhaseMachine {
                 Some(self.go(t, Phase::GaveUp, Some(Abort::RobotTrip)))
             }
             Phase::Acquisition if held_for_s >= p.robot_held_give_up_s => {
-                Some(self.go(t, Phase::GaveUp, Some(Abort::DockingRefused)))
+                Some(self.go(t, Phase::GaveUp, Some(Abort::OperatorHeld)))
             }
             // Tracking starts over the plate, well inside the barrier, on a robot whose
             // operator lets it dock.
@@ -231,7 +234,7 @@ impl PhaseMachine {
                 } else if i.robot_held {
                     // The operator's decision, not a failed attempt: back to the acquisition
                     // height at once, no retry spent.
-                    Some(self.go(t, Phase::Acquisition, Some(Abort::DockingRefused)))
+                    Some(self.go(t, Phase::Acquisition, Some(Abort::OperatorHeld)))
                 } else if marker_lost {
                     Some(self.abort(t, Abort::MarkerLost))
                 } else if outside {
@@ -464,16 +467,17 @@ mod tests {
     fn no_landing_on_a_robot_that_is_not_docking() {
         let mut m = patient();
         m.update(&seen(1.0));
-        // Calm, but the robot has not granted docking (its operator holds it): no descent.
-        let held = PhaseInputs {
+        // Calm, but the robot has not granted docking (and its status does not say why): no
+        // descent, and the tracking timeout spends a retry.
+        let refusing = PhaseInputs {
             safety_period: true,
             robot_docking: false,
             ..seen(2.0)
         };
-        assert_eq!(m.update(&held), None);
+        assert_eq!(m.update(&refusing), None);
         assert_eq!(m.phase(), Phase::Tracking);
         assert_eq!(m.height_setpoint_m(2.0), 0.8);
-        let tr = m.update(&held.at(11.2)).unwrap();
+        let tr = m.update(&refusing.at(11.2)).unwrap();
         assert_eq!(
             (tr.to, tr.abort),
             (Phase::Acquisition, Some(Abort::DockingRefused))
@@ -515,7 +519,7 @@ mod tests {
         let tr = m.update(&held.at(17.0)).unwrap();
         assert_eq!(
             (tr.to, tr.abort),
-            (Phase::Acquisition, Some(Abort::DockingRefused))
+            (Phase::Acquisition, Some(Abort::OperatorHeld))
         );
         assert_eq!(m.retries(), 0);
         assert_eq!(m.update(&seen(18.0)).unwrap().to, Phase::Tracking);
@@ -525,7 +529,7 @@ mod tests {
         let tr = m.update(&held.at(38.6)).unwrap();
         assert_eq!(
             (tr.to, tr.abort),
-            (Phase::GaveUp, Some(Abort::DockingRefused))
+            (Phase::GaveUp, Some(Abort::OperatorHeld))
         );
     }
 
