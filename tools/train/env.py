@@ -164,6 +164,13 @@ class EnvConfig:
     stand_prob: float = 0.1
     straight_prob: float = 0.4
     turn_prob: float = 0.1
+    # a random zero command (not a flank stop) lasts stand_cmd_s (lowest, highest) instead of
+    # command_resample_s; None: command_resample_s
+    stand_cmd_s: tuple | None = None
+    # at a resample after a zero command, the share of the episodes (without docking requests,
+    # not in heading mode) that turn in place: from four feet down the turn is what a standing
+    # policy is slowest to start (himha7 13950 turned from its reset pose, not after 3 s standing)
+    turn_after_stand_prob: float = 0.0
     default_start_prob: float = 0.5      # reset exactly in the default pose, at rest
     height_x: tuple = (-0.5, 0.5, 11)
     height_y: tuple = (-0.3, 0.3, 7)
@@ -316,6 +323,11 @@ class AliengoEnv:
         stand = self.rng.random(n) < c.stand_prob
         cmd[stand] = 0.0
         hm = self.heading_mode[ids]
+        if c.turn_after_stand_prob > 0.0:
+            was_still = ~(self.commands[ids] != 0.0).any(1) & (self.ep_len[ids] > 0) & ~dock & ~hm
+            go = was_still & (self.rng.random(n) < c.turn_after_stand_prob)
+            cmd[go] = 0.0
+            cmd[go, 2] = self.rng.uniform(0.2, max(wz, 0.21), int(go.sum())) * self.rng.choice([-1.0, 1.0], int(go.sum()))
         if hm.any():  # forward along the episode's heading; the yaw rate is set every step
             lo = np.where(dock, 0.1, 0.3)[hm]
             hi = np.where(dock, c.dock_vx[1], max(vx1, 0.31))[hm]
@@ -328,6 +340,9 @@ class AliengoEnv:
             cmd[self.stopped[ids]] = 0.0
         self.commands[ids] = cmd
         self.cmd_timer[ids] = c.command_resample_s
+        if c.stand_cmd_s is not None:
+            still = ~(cmd != 0.0).any(1) & ~hm & ~self.stopped[ids]
+            self.cmd_timer[ids[still]] = self.rng.uniform(*c.stand_cmd_s, int(still.sum()))
 
     def _update_docking(self):
         if self.external_commands:

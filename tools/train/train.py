@@ -313,12 +313,12 @@ ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max
                "slope_walk_prob", "stand_prob", "turn_prob", "flat_prob", "terrain_cmd_prob", "flank_cmd_prob",
                "flank_stop_prob",
                "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns",
-               "stair_tread_m")
+               "stair_tread_m", "stand_cmd_s", "turn_after_stand_prob")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel", "stand_air",
                   "dock_track", "turn_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits")
 
 
-PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m", "stair_tread_m")
+PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m", "stair_tread_m", "stand_cmd_s")
 FLAG_OPTIONS = ("trip_joint_speed", "stair_risers")   # given without a value: on
 
 
@@ -404,6 +404,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--stand-prob", type=float, default=None, help="share of zero commands")
     ap.add_argument("--turn-prob", type=float, default=None,
                     help="share of commands that turn in place (D = 0; a zero linear command)")
+    ap.add_argument("--stand-cmd-s", type=float, nargs=2, default=None, metavar=("LOWEST", "HIGHEST"),
+                    help="a random zero command lasts this long, s (default: the command resample period)")
+    ap.add_argument("--turn-after-stand-prob", type=float, default=None,
+                    help="share of the resamples after a zero command that turn in place (D = 0)")
     ap.add_argument("--columns", nargs="+", choices=T.KINDS, default=None,
                     help="terrain type of each curriculum column (default: HIMLoco's proportions)")
     ap.add_argument("--stairs-m", type=float, nargs=2, default=None, metavar=("FIRST", "TOP"),

@@ -379,6 +379,30 @@ def test_turning_in_place_pays_for_its_yaw_rate_error_linearly():
     assert np.allclose(terms["turn_track"], [-1.0 * env.dt, -1.0 * env.dt, 0.0, 0.0])
 
 
+def test_a_robot_that_stood_is_told_to_turn_in_place_and_its_stand_is_short():
+    """With turn_after_stand_prob 1, every episode past its start whose command was zero turns in
+    place at its next command (0.2 rad/s or more); a zero command lasts stand_cmd_s, the others the
+    resample period."""
+    cfg = EnvConfig(num_envs=64, num_models=1, terrain="flat", randomise=False, stand_prob=0.5,
+                    turn_prob=0.0, turn_after_stand_prob=1.0, stand_cmd_s=(2.0, 4.0))
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    ids = np.arange(64)
+    env.docking[:] = 0.0
+    env.dock_enabled[:] = False
+    env.heading_mode[:] = False
+    env.ep_len[:] = 100
+    env.commands[:] = 0.0
+    env.commands[32:, 0] = 0.5
+    env._resample_commands(ids)
+    turned = env.commands[:32]
+    assert np.all(turned[:, :2] == 0.0) and np.all(np.abs(turned[:, 2]) >= 0.2)
+    assert np.allclose(env.cmd_timer[:32], cfg.command_resample_s)
+    still = ~(env.commands[32:] != 0.0).any(1)
+    assert still.any() and (~still).any()
+    assert np.all((env.cmd_timer[32:][still] >= 2.0) & (env.cmd_timer[32:][still] <= 4.0))
+    assert np.allclose(env.cmd_timer[32:][~still], cfg.command_resample_s)
+
+
 def test_a_swinging_foot_pays_for_its_height_error_above_the_terrain_under_it():
     """A foot in the air at the target height above the ground under it pays nothing, one lower
     pays its squared shortfall, over a step as on flat ground; feet in contact and robots without
