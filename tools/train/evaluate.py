@@ -168,8 +168,23 @@ def eval_walk(net, out: Path, n=8, secs=20.0):
         res[name] = {"D": d, "falls": int(fallen.sum()), "runs": n, "mean_speed_mps": float(speed.mean()),
                      "max_run_mean_speed_mps": float(speed.mean(0).max())}
         print(name, json.dumps(res[name]), flush=True)
+    res["yaw_0.5_after_stand"] = eval_turn_after_stand(net, n, secs=secs)
+    print("yaw_0.5_after_stand", json.dumps(res["yaw_0.5_after_stand"]), flush=True)
     (out / "walk.json").write_text(json.dumps(res, indent=1))
     return res
+
+
+def eval_turn_after_stand(net, n=8, still_s=3.0, secs=20.0, settle_s=5.0):
+    """An operator's `stand`, then `walk --wz 0.5`: a turn in place from four feet down, which a
+    policy can start from its reset pose and still not after standing a while. The yaw rate from
+    settle_s after the turn command."""
+    env = eval_env(n, spawn_yaw=0.0)
+    still = int(still_s / 0.02)
+    sched = lambda t, e: _set(e, 0.0, 0.0, 0.0 if t < still else 0.5, 0.0)  # noqa: E731
+    fallen, _, tr = Rollout(net, env).run(still + int(secs / 0.02), sched, ["omega_b"])
+    wz = tr["omega_b"][still + int(settle_s / 0.02):, :, 2]
+    return {"command": [0.0, 0.0, 0.5], "D": 0.0, "falls": int(fallen.sum()), "runs": n,
+            "mean_wz": float(wz.mean()), "min_run_mean_wz": float(wz.mean(0).min())}
 
 
 def slope_env(n: int, deg: float) -> AliengoEnv:

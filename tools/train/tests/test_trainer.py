@@ -198,6 +198,32 @@ def test_evaluation_protocols_run(tmp_path):
     assert np.all(e.docking == 1.0)
 
 
+def test_the_turn_after_stand_probe_stands_then_turns_and_measures_the_turn_only(tmp_path, monkeypatch):
+    """evaluate walk's yaw_0.5_after_stand: a zero command for still_s, then 0.5 rad/s; its yaw rate
+    is the mean from settle_s after the turn command (a robot that stays standing reports 0)."""
+    from tools.train import evaluate as V
+    env = _small_env()
+    runner = Runner(env, PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    net = V.load_policy(runner.save(tmp_path / "model_0.pt"))
+    seen = []
+    run = V.Rollout.run
+
+    def spy(self, steps, schedule, record=None):
+        def sched(t, e):
+            schedule(t, e)
+            seen.append((t, float(e.commands[0, 2])))
+        out = run(self, steps, sched, record)
+        out[2]["omega_b"][:] = 9.0              # before the window: not counted
+        out[2]["omega_b"][15:, :, 2] = 0.4      # from settle_s (0.1 s) after the command at 0.2 s
+        return out
+
+    monkeypatch.setattr(V.Rollout, "run", spy)
+    res = V.eval_turn_after_stand(net, n=2, still_s=0.2, secs=0.4, settle_s=0.1)
+    assert {t for t, _ in seen} == set(range(31))   # the last one sets up a step not run
+    assert all(wz == (0.0 if t < 10 else 0.5) for t, wz in seen)
+    assert res["runs"] == 2 and np.isclose(res["mean_wz"], 0.4) and np.isclose(res["min_run_mean_wz"], 0.4)
+
+
 def test_the_standing_probe_stops_the_walk_and_reports_the_drift(tmp_path, monkeypatch):
     """evaluate stand: the walk's command lapses to zero and stays there; what the probe reports
     is measured over the standing part only."""
