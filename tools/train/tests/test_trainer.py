@@ -198,12 +198,11 @@ def test_evaluation_protocols_run(tmp_path):
     assert np.all(e.docking == 1.0)
 
 
-def test_the_turn_after_stand_probe_stands_then_turns_and_measures_the_turn_only(tmp_path, monkeypatch):
-    """evaluate walk's yaw_0.5_after_stand: a zero command for still_s, then 0.5 rad/s; its yaw rate
-    is the mean from settle_s after the turn command (a robot that stays standing reports 0)."""
+def _spied_probe(tmp_path, monkeypatch, look, doctor=None):
+    """evaluate with an untrained policy and its rollouts spied on: seen gets (t, look(env)) at
+    each schedule call; doctor(out) may rewrite a rollout's traces."""
     from tools.train import evaluate as V
-    env = _small_env()
-    runner = Runner(env, PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    runner = Runner(_small_env(), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
     net = V.load_policy(runner.save(tmp_path / "model_0.pt"))
     seen = []
     run = V.Rollout.run
@@ -211,13 +210,24 @@ def test_the_turn_after_stand_probe_stands_then_turns_and_measures_the_turn_only
     def spy(self, steps, schedule, record=None):
         def sched(t, e):
             schedule(t, e)
-            seen.append((t, float(e.commands[0, 2])))
+            seen.append((t, look(e)))
         out = run(self, steps, sched, record)
-        out[2]["omega_b"][:] = 9.0              # before the window: not counted
-        out[2]["omega_b"][15:, :, 2] = 0.4      # from settle_s (0.1 s) after the command at 0.2 s
+        if doctor is not None:
+            doctor(out)
         return out
 
     monkeypatch.setattr(V.Rollout, "run", spy)
+    return V, net, seen
+
+
+def test_the_turn_after_stand_probe_stands_then_turns_and_measures_the_turn_only(tmp_path, monkeypatch):
+    """evaluate walk's yaw_0.5_after_stand: a zero command for still_s, then 0.5 rad/s; its yaw rate
+    is the mean from settle_s after the turn command (a robot that stays standing reports 0)."""
+    def turning_late(out):
+        out[2]["omega_b"][:] = 9.0              # before the window: not counted
+        out[2]["omega_b"][15:, :, 2] = 0.4      # from settle_s (0.1 s) after the command at 0.2 s
+
+    V, net, seen = _spied_probe(tmp_path, monkeypatch, lambda e: float(e.commands[0, 2]), turning_late)
     res = V.eval_turn_after_stand(net, n=2, still_s=0.2, secs=0.4, settle_s=0.1)
     assert {t for t, _ in seen} == set(range(31))   # the last one sets up a step not run
     assert all(wz == (0.0 if t < 10 else 0.5) for t, wz in seen)
@@ -227,24 +237,11 @@ def test_the_turn_after_stand_probe_stands_then_turns_and_measures_the_turn_only
 def test_the_standing_probe_stops_the_walk_and_reports_the_drift(tmp_path, monkeypatch):
     """evaluate stand: the walk's command lapses to zero and stays there; what the probe reports
     is measured over the standing part only."""
-    from tools.train import evaluate as V
-    env = _small_env()
-    runner = Runner(env, PPOConfig(steps_per_env=4, save_every=0), tmp_path)
-    net = V.load_policy(runner.save(tmp_path / "model_0.pt"))
-    seen = []
-    run = V.Rollout.run
-
-    def spy(self, steps, schedule, record=None):
-        def sched(t, e):
-            schedule(t, e)
-            seen.append((t, float(e.commands[0, 0]), float(e.docking[0])))
-        return run(self, steps, sched, record)
-
-    monkeypatch.setattr(V.Rollout, "run", spy)
+    V, net, seen = _spied_probe(tmp_path, monkeypatch, lambda e: (float(e.commands[0, 0]), float(e.docking[0])))
     res = V.eval_slope_stand(net, tmp_path, n=2, deg=10.0, walk_s=0.2, stand_s=5.2)
     stop = 10
-    assert all(vx == 0.3 for t, vx, _ in seen if t < stop) and all(vx == 0.0 for t, vx, _ in seen if t >= stop)
-    assert all(d == 0.0 for t, _, d in seen if t < 200)
+    assert all(vx == 0.3 for t, (vx, _) in seen if t < stop) and all(vx == 0.0 for t, (vx, _) in seen if t >= stop)
+    assert all(d == 0.0 for t, (_, d) in seen if t < 200)
     saved = json.loads((tmp_path / "stand_10.json").read_text())
     assert saved == res and res["runs"] == 2 and 0 <= res["falls_standing"] <= res["falls"] <= 2
     assert res["max_moved_standing_m"] >= res["mean_moved_standing_m"] >= 0.0
