@@ -317,7 +317,7 @@ class AliengoEnv:
         cmd[straight & ~dock, 2] = 0.0
         turn = (self.rng.random(n) < c.turn_prob) & ~dock
         cmd[turn, :2] = 0.0
-        cmd[turn, 2] = self.rng.uniform(0.2, max(wz, 0.21), int(turn.sum())) * self.rng.choice([-1.0, 1.0], int(turn.sum()))
+        cmd[turn, 2] = self._turn_rates(int(turn.sum()), wz)
         small = (np.linalg.norm(cmd[:, :2], axis=1) < 0.1) & ~turn
         cmd[small, :2] = 0.0
         stand = self.rng.random(n) < c.stand_prob
@@ -327,7 +327,7 @@ class AliengoEnv:
             was_still = ~(self.commands[ids] != 0.0).any(1) & (self.ep_len[ids] > 0) & ~dock & ~hm
             go = was_still & (self.rng.random(n) < c.turn_after_stand_prob)
             cmd[go] = 0.0
-            cmd[go, 2] = self.rng.uniform(0.2, max(wz, 0.21), int(go.sum())) * self.rng.choice([-1.0, 1.0], int(go.sum()))
+            cmd[go, 2] = self._turn_rates(int(go.sum()), wz)
         if hm.any():  # forward along the episode's heading; the yaw rate is set every step
             lo = np.where(dock, 0.1, 0.3)[hm]
             hi = np.where(dock, c.dock_vx[1], max(vx1, 0.31))[hm]
@@ -343,6 +343,10 @@ class AliengoEnv:
         if c.stand_cmd_s is not None:
             still = ~(cmd != 0.0).any(1) & ~hm & ~self.stopped[ids]
             self.cmd_timer[ids[still]] = self.rng.uniform(*c.stand_cmd_s, int(still.sum()))
+
+    def _turn_rates(self, k, wz):
+        """k yaw-rate commands for turning in place: 0.2 rad/s up to the range's wz, either way."""
+        return self.rng.uniform(0.2, max(wz, 0.21), k) * self.rng.choice([-1.0, 1.0], k)
 
     def _update_docking(self):
         if self.external_commands:
