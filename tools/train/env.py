@@ -169,7 +169,8 @@ class EnvConfig:
     stand_cmd_s: tuple | None = None
     # at a resample after a zero command, the share of the episodes (without docking requests,
     # not in heading mode) that turn in place: from four feet down the turn is what a standing
-    # policy is slowest to start (himha7 13950 turned from its reset pose, not after 3 s standing)
+    # policy is slowest to start (himha7 6a's 13950 turned from its reset pose, not after 3 s
+    # of standing)
     turn_after_stand_prob: float = 0.0
     default_start_prob: float = 0.5      # reset exactly in the default pose, at rest
     height_x: tuple = (-0.5, 0.5, 11)
