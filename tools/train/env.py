@@ -325,7 +325,7 @@ class AliengoEnv:
         cmd[stand] = 0.0
         hm = self.heading_mode[ids]
         if c.turn_after_stand_prob > 0.0:
-            was_still = ~(self.commands[ids] != 0.0).any(1) & (self.ep_len[ids] > 0) & ~dock & ~hm
+            was_still = ~self.commands[ids].any(1) & (self.ep_len[ids] > 0) & ~dock & ~hm
             go = was_still & (self.rng.random(n) < c.turn_after_stand_prob)
             cmd[go] = 0.0
             cmd[go, 2] = self._turn_rates(int(go.sum()), wz)
@@ -342,7 +342,7 @@ class AliengoEnv:
         self.commands[ids] = cmd
         self.cmd_timer[ids] = c.command_resample_s
         if c.stand_cmd_s is not None:
-            still = ~(cmd != 0.0).any(1) & ~hm & ~self.stopped[ids]
+            still = ~cmd.any(1) & ~hm & ~self.stopped[ids]
             self.cmd_timer[ids[still]] = self.rng.uniform(*c.stand_cmd_s, int(still.sum()))
 
     def _turn_rates(self, k, wz):
@@ -710,7 +710,9 @@ class AliengoEnv:
         fv_xy = np.linalg.norm(q["foot_vel"][..., :2], axis=-1)
         t["foot_clearance"] = w.foot_clearance * np.sum((rel_b[..., 2] + 0.20) ** 2 * np.sqrt(fv_xy), 1)
         t["collision"] = w.collision * q["leg_contact"]
-        moving = (np.linalg.norm(cmd[:, :2], axis=1) > 0.05) | (np.abs(cmd[:, 2]) > 0.1)
+        walking = np.linalg.norm(cmd[:, :2], axis=1) > 0.05
+        yawing = np.abs(cmd[:, 2]) > 0.1
+        moving = walking | yawing
         if w.feet_swing_height or w.feet_swing_apex:
             fp = q["foot_pos"]
             lift = fp[..., 2] - self.hmap.height_at(fp[..., 0], fp[..., 1])
@@ -752,8 +754,7 @@ class AliengoEnv:
         t["stand_vel"] = w.stand_vel * np.linalg.norm(q["vel_b"][:, :2], axis=1) * ~moving
         t["stand_air"] = w.stand_air * np.sum(~contact, 1) * ~moving
         t["dock_track"] = w.dock_track * np.sqrt(lin_err) * (d > 0.5)
-        turning = (np.linalg.norm(cmd[:, :2], axis=1) <= 0.05) & (np.abs(cmd[:, 2]) > 0.1)
-        t["turn_track"] = w.turn_track * np.sqrt(yaw_err) * turning
+        t["turn_track"] = w.turn_track * np.sqrt(yaw_err) * (yawing & ~walking)
         t = {k: v * dt for k, v in t.items()}
         self._lin_err = lin_err
         return sum(t.values()), t
