@@ -112,6 +112,21 @@ class Rollout:
         return fallen, fall_step, {k: np.array(v) for k, v in traces.items()}
 
 
+def fall_report(fall_step, tr, before_s=0.2):
+    """When and how each fallen robot fell, from a rollout's "grav" and "xy" traces: the time (s),
+    where the trunk was, and its tilt before_s earlier (a level trunk that then falls was rolled
+    over by its legs or the terrain, not tipped by a tilt that grew)."""
+    back = int(round(before_s / 0.02))
+    report = []
+    for i in np.flatnonzero(fall_step >= 0):
+        t = int(fall_step[i])
+        g = tr["grav"][max(t - back, 0), i]
+        report.append({"robot": int(i), "t_s": round(t * 0.02, 2),
+                       "x_m": round(float(tr["xy"][t, i, 0]), 2), "y_m": round(float(tr["xy"][t, i, 1]), 2),
+                       f"abs_gxy_{before_s:g}s_before": round(float(np.hypot(g[0], g[1])), 3)})
+    return report
+
+
 def _set(env, vx=0.0, vy=0.0, wz=0.0, d=0.0):
     env.commands[:, 0] = vx
     env.commands[:, 1] = vy
@@ -201,7 +216,7 @@ def eval_slope(net, out: Path, n=8, deg=15.0):
         dock = t_on <= t < t_off
         _set(e, 0.3 if dock else 0.5, 0.0, 0.0, 1.0 if dock else 0.0)
 
-    fallen, _, tr = Rollout(net, env).run(int(15 / 0.02), sched, ["grav", "vel_b", "xy"])
+    fallen, fall_step, tr = Rollout(net, env).run(int(15 / 0.02), sched, ["grav", "vel_b", "xy"])
     g = tr["grav"]
     on_slope = tr["xy"][..., 0] > 2.0   # all four feet past the foot of the slope
     dock_w = slice(t_on + 50, t_off)   # from 1 s after D = 1
@@ -215,7 +230,8 @@ def eval_slope(net, out: Path, n=8, deg=15.0):
            "D1_frac_steps_gx_gy_below_0.05": float(((np.abs(g[dock_w][..., 0]) < 0.05) & (np.abs(g[dock_w][..., 1]) < 0.05)).mean()),
            "D1_mean_vx": float(tr["vel_b"][dock_w][..., 0].mean()),
            # sideways drift on a zero yaw command (the map is terrain.FIG5_WIDTH_M wide)
-           "max_abs_y_m": float(np.abs(tr["xy"][..., 1]).max())}
+           "max_abs_y_m": float(np.abs(tr["xy"][..., 1]).max()),
+           "fell": fall_report(fall_step, tr)}
     print("slope", json.dumps(res), flush=True)
     tag = "" if deg == 15.0 else f"_{deg:g}"
     np.savez_compressed(out / f"slope{tag}_trace.npz", grav=g.astype(np.float32), x=tr["xy"][..., 0].astype(np.float32))
@@ -234,7 +250,7 @@ def eval_slope_stand(net, out: Path, n=8, deg=15.0, walk_s=12.0, stand_s=25.0):
         _set(e, 0.3 if t < stop else 0.0, 0.0, 0.0, 1.0 if 200 <= t < 400 else 0.0)
 
     fallen, fall_step, tr = Rollout(net, env).run(stop + int(stand_s / 0.02), sched,
-                                                  ["xy", "vel_b", "yaw", "contact"])
+                                                  ["xy", "vel_b", "yaw", "contact", "grav"])
     still = slice(stop + 250, None)
     speed = np.linalg.norm(tr["vel_b"][still][..., :2], axis=-1)
     moved = np.linalg.norm(tr["xy"][-1] - tr["xy"][stop], axis=-1)
@@ -248,7 +264,8 @@ def eval_slope_stand(net, out: Path, n=8, deg=15.0, walk_s=12.0, stand_s=25.0):
            # standing is four feet down; a trot in place is what creeps
            "four_feet_down_frac_standing": float((tr["contact"][still].sum(-1) == 4).mean()),
            # `himha sim`'s scene is a 4 m wide lane: past |y| = 2 m its robot walks off the side
-           "max_abs_y_m": float(np.abs(tr["xy"][..., 1]).max())}
+           "max_abs_y_m": float(np.abs(tr["xy"][..., 1]).max()),
+           "fell": fall_report(fall_step, tr)}
     print("stand", json.dumps(res), flush=True)
     (out / f"stand_{deg:g}.json").write_text(json.dumps(res, indent=1))
     return res

@@ -249,6 +249,23 @@ def test_the_standing_probe_stops_the_walk_and_reports_the_drift(tmp_path, monke
     assert 0.0 <= res["four_feet_down_frac_standing"] <= 1.0
 
 
+def test_the_slope_probe_says_when_where_and_how_level_each_fall_was(tmp_path, monkeypatch):
+    """evaluate slope: besides how many fell, each fall's time, place and the trunk's tilt 0.2 s
+    before it (a level trunk rolled over, or a tilt that grew)."""
+    def one_falls(out):
+        fallen, fall_step, tr = out
+        fallen[:] = [False, True]
+        fall_step[:] = [-1, 40]                     # 0.8 s in
+        tr["grav"][30, 1] = [0.03, -0.04, -0.998]   # 0.2 s before: level
+        tr["xy"][40, 1] = [2.5, -0.3]
+
+    V, net, _ = _spied_probe(tmp_path, monkeypatch, lambda e: None, one_falls)
+    res = V.eval_slope(net, tmp_path, n=2, deg=10.0)
+    assert res["falls"] == 1
+    assert res["fell"] == [{"robot": 1, "t_s": 0.8, "x_m": 2.5, "y_m": -0.3, "abs_gxy_0.2s_before": 0.05}]
+    assert json.loads((tmp_path / "slope_10.json").read_text())["fell"] == res["fell"]
+
+
 def test_sim2sim_runs_the_deployment_loop():
     from tools.train import sim2sim
     r = sim2sim.run(REPO_ROOT_POLICY, secs=0.3, vx=0.5)
