@@ -181,10 +181,11 @@ class EnvConfig:
 class AliengoEnv:
     """num_envs Aliengos. step(actions) -> (obs_history, critic_obs, rewards, dones, info)."""
 
-    def __init__(self, cfg: EnvConfig, seed: int = 0, nthread: int = 2, hmap: T.HeightMap | None = None,
-                 spawn_xy=None, spawn_yaw=None):
-        """cfg.terrain "custom" takes hmap (evaluation tracks); spawn_xy/spawn_yaw fix the start
-        poses and then commands and D are left to the caller (external_commands)."""
+    def __init__(self, cfg: EnvConfig, seed: int = 0, nthread: int = 2,
+                 hmap: T.HeightMap | T.TrainingTerrain | None = None, spawn_xy=None, spawn_yaw=None):
+        """cfg.terrain "custom" takes hmap (evaluation tracks; a TrainingTerrain brings its own
+        collision ground and boxes); spawn_xy/spawn_yaw fix the start poses and then commands and
+        D are left to the caller (external_commands)."""
         self.cfg = cfg
         self.rng = np.random.default_rng(seed)
         E = self.num_envs = cfg.num_envs
@@ -192,7 +193,7 @@ class AliengoEnv:
         self.spawn_xy = None if spawn_xy is None else np.broadcast_to(np.asarray(spawn_xy, float), (E, 2)).copy()
         self.spawn_yaw = None if spawn_yaw is None else np.broadcast_to(np.asarray(spawn_yaw, float), (E,)).copy()
         if cfg.terrain == "custom":
-            self.terrain = T.TrainingTerrain(hmap, 1, ["custom"])
+            self.terrain = hmap if isinstance(hmap, T.TrainingTerrain) else T.TrainingTerrain(hmap, 1, ["custom"])
         elif cfg.terrain == "flat":
             self.terrain = T.training_terrain(levels=1, columns=["flat"] * 4, flat=True, border=cfg.border_m)
         else:

@@ -6,6 +6,7 @@
     python3 -m tools.train.evaluate fig5   CKPT --out DIR   # the paper's Fig. 5 protocol
     python3 -m tools.train.evaluate table1 CKPT --out DIR [--runs 32]   # the Table I tracks
     python3 -m tools.train.evaluate terrain CKPT --out DIR [--levels 1 3 5 7 9]  # the curriculum's rule
+    python3 -m tools.train.evaluate stairs CKPT --out DIR [--step-cm 12]   # `himha sim`'s stairs walk
     python3 -m tools.train.evaluate all    CKPT --out DIR
 
 Each writes <name>.json (and .npz traces) in DIR. The evaluation model is the nominal one (no
@@ -301,6 +302,61 @@ def eval_fig5(net, out: Path, n=8):
     return res
 
 
+# `himha sim`'s stairs walk (tools/sim_eval.py): the heading held by a proportional yaw command
+STAIRS_VX = 0.5
+STAIRS_HEADING_GAIN = 1.0          # rad/s per rad of heading error
+STAIRS_WZ_MAX = (0.5, 0.2)         # rad/s, with D = 0 and while docking
+DOCK_VX_MAX = 0.3                  # the deployment's docking speed limit, m/s
+STAIRS_END_X_M = T.SIM_STAIRS_GAP_M + 20 * T.SIM_TREAD_M   # past the last tread: crossed
+
+
+def eval_stairs(net, out: Path, n=16, step_m=0.12, secs=24.0, dock=False, seed=0):
+    """`himha sim`'s stairs:<cm> scene and walk (sim_eval's stairs, with dock=True its
+    stairs_dock): 10 steps up and 10 down on a 4 m lane from 1 m ahead, walked at 0.5 m/s for
+    secs holding the start heading. A robot crosses if its trunk gets past the last tread without
+    a fall; it leaves the lane past |y| = 2 m, where the stairs end in a drop. dock: a request
+    4 s into the walk, for 5 s, at the docking limits; mean |g_x|, |g_y| from 1 s after it, of
+    the robots standing until its end. The robots start up to 0.1 m and 0.05 rad off the
+    origin and its heading (seeded), as `himha sim`'s robot stands up a little off it."""
+    rng = np.random.default_rng(seed)
+    yaw0 = rng.uniform(-0.05, 0.05, n)
+    env = eval_env(n, T.sim_stairs(step_m), spawn_xy=rng.uniform(-0.1, 0.1, (n, 2)), spawn_yaw=yaw0)
+    t_on, t_off = int(4 / 0.02), int(9 / 0.02)
+
+    def sched(t, e):
+        docking = dock and t_on <= t < t_off
+        err = yaw0 - _yaw(e)
+        lim = STAIRS_WZ_MAX[int(docking)]
+        wz = np.clip(STAIRS_HEADING_GAIN * np.arctan2(np.sin(err), np.cos(err)), -lim, lim)
+        _set(e, DOCK_VX_MAX if docking else STAIRS_VX, 0.0, wz, float(docking))
+
+    steps = int(secs / 0.02)
+    fallen, fall_step, tr = Rollout(net, env).run(steps, sched, ["xy", "grav"])
+    # what each robot did before it fell (the env then starts it again)
+    alive = np.arange(steps)[:, None] < np.where(fall_step >= 0, fall_step + 1, steps)[None, :]
+    x = np.where(alive, tr["xy"][..., 0], -np.inf)
+    out_of_lane = alive & (np.abs(tr["xy"][..., 1]) > T.SIM_LANE_M / 2)
+    crossed = ~fallen & (x.max(0) > STAIRS_END_X_M)
+    res = {"step_m": step_m, "runs": n, "crossed": int(crossed.sum()), "falls": int(fallen.sum()),
+           "mean_furthest_m": float(x.max(0).mean()),
+           "left_lane": int(out_of_lane.any(0).sum()),
+           "max_abs_y_m": float(np.abs(np.where(alive, tr["xy"][..., 1], 0.0)).max()),
+           "fell": fall_report(fall_step, tr)}
+    if dock:
+        w = slice(t_on + 50, t_off)
+        up = fall_step < 0
+        up |= fall_step >= t_off
+        g = np.abs(tr["grav"][w][:, up])
+        res.update({"mean_x_at_request_m": float(tr["xy"][t_on, :, 0].mean()),
+                    "standing_through_request": int(up.sum()),
+                    "D1_mean_abs_gx_after_1s": float(g[..., 0].mean()) if up.any() else None,
+                    "D1_mean_abs_gy_after_1s": float(g[..., 1].mean()) if up.any() else None})
+    name = f"stairs{'_dock' if dock else ''}_{step_m * 100:g}"
+    print(name, json.dumps(res), flush=True)
+    (out / f"{name}.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
 def _plot_fig5(traces, path):
     import matplotlib
     matplotlib.use("Agg")
@@ -416,12 +472,14 @@ def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["walk", "slope", "stand", "fig5", "table1", "terrain", "all"])
+    ap.add_argument("what", choices=["walk", "slope", "stand", "fig5", "table1", "terrain", "stairs", "all"])
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--runs", type=int, default=32, help="Table I runs per track")
     ap.add_argument("--slope-deg", type=float, nargs="+", default=[15.0],
                     help="inclines of the slope protocol, degrees")
+    ap.add_argument("--step-cm", type=float, nargs="+", default=[12.0],
+                    help="step heights of the stairs protocol (`himha sim`'s stairs:<cm>), cm")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--levels", type=int, nargs="+", default=[1, 3, 5, 7, 9], help="levels of the terrain probe")
     ap.add_argument("--per-type", type=int, default=16, help="robots per terrain type and level (terrain probe)")
@@ -448,6 +506,10 @@ def main(argv=None) -> int:
             eval_slope_stand(net, args.out, deg=deg)
     if args.what in ("fig5", "all"):
         eval_fig5(net, args.out)
+    if args.what in ("stairs", "all"):
+        for cm in args.step_cm:
+            eval_stairs(net, args.out, step_m=cm / 100.0)
+            eval_stairs(net, args.out, step_m=cm / 100.0, dock=True)
     if args.what in ("table1", "all"):
         eval_table1(net, args.out, args.runs)
     if args.what in ("terrain", "all"):

@@ -312,6 +312,34 @@ def track(kind: str, levels: int = 10, level_len: float = 8.0, width: float = 4.
 FIG5_WIDTH_M = 12.0
 
 
+SIM_LANE_M = 4.0         # `himha sim`'s terrain pieces are this wide (src/scene.rs LANE_WIDTH_M)
+SIM_TREAD_M = 0.40       # its stairs' tread
+SIM_STAIRS_GAP_M = 1.0   # its terrain starts this far ahead of the robot's start
+
+
+def sim_stairs(step_m: float, treads_per_side: int = 10) -> TrainingTerrain:
+    """`himha sim`'s `stairs:<cm>` scene (src/scene.rs): from x = SIM_STAIRS_GAP_M, treads of
+    SIM_TREAD_M at 1..=10 step heights up, then 9..=0 down, each a solid box from the floor,
+    SIM_LANE_M wide about y = 0; beside and beyond it the floor. The robot starts at the origin."""
+    boxes = []
+    heights = [step_m * (i + 1) for i in range(treads_per_side)] + \
+              [step_m * (treads_per_side - 1 - i) for i in range(treads_per_side)]
+    for i, z in enumerate(heights):
+        if z > 0.0:
+            boxes.append((SIM_STAIRS_GAP_M + (i + 0.5) * SIM_TREAD_M, 0.0, z / 2.0,
+                          SIM_TREAD_M / 2.0, SIM_LANE_M / 2.0, z / 2.0))
+    nx = int(round(16.0 / RES)) + 1
+    ny = int(round(12.0 / RES)) + 1
+    x = np.arange(nx) * RES - 3.0
+    y = np.arange(ny) * RES - 6.0
+    i = np.floor((x - SIM_STAIRS_GAP_M) / SIM_TREAD_M).astype(int)
+    hx = np.where((i >= 0) & (i < len(heights)), np.take(heights, np.clip(i, 0, len(heights) - 1)), 0.0)
+    h = np.where(np.abs(y)[:, None] <= SIM_LANE_M / 2.0, hx[None, :], 0.0)
+    floor = HeightMap(np.zeros_like(h), x0=-3.0, y0=-6.0, res=RES)
+    return TrainingTerrain(HeightMap(h, x0=-3.0, y0=-6.0, res=RES), 1, ["custom"], collision=floor,
+                           boxes=np.array(boxes, dtype=float).reshape(-1, 6))
+
+
 def fig5_terrain(kind: str, slope_deg: float = 15.0) -> HeightMap:
     """Flat ground, then from x = 1.5 m: 'stairs' (0.12 m up-steps), 'slope' (15 degrees unless
     slope_deg says otherwise) or 'flat'; FIG5_WIDTH_M across, centred on y = 0."""

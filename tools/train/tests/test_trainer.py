@@ -266,6 +266,55 @@ def test_the_slope_probe_says_when_where_and_how_level_each_fall_was(tmp_path, m
     assert json.loads((tmp_path / "slope_10.json").read_text())["fell"] == res["fell"]
 
 
+def test_the_stairs_probe_has_himha_sims_stairs_scene():
+    """evaluate stairs' terrain is src/scene.rs's stairs:12: from x = 1 m, treads of 0.4 m at
+    1..=10 steps up and 9..=0 down, a 4 m wide lane of solid boxes with the floor beside it;
+    the ground MuJoCo collides with is where the height map says."""
+    tt = T.sim_stairs(0.12)
+    env = AliengoEnv(EnvConfig(num_envs=1, num_models=1, terrain="custom", randomise=False), seed=0, nthread=1,
+                     hmap=tt, spawn_xy=(0.0, 0.0), spawn_yaw=0.0)
+    m, d = env.models[0], mujoco.MjData(env.models[0])
+    mujoco.mj_forward(m, d)
+    for x, y, want in ((0.5, 0.0, 0.0), (1.2, 0.0, 0.12), (4.8, 1.9, 1.20), (5.1, -1.9, 1.08),
+                       (8.8, 0.0, 0.0), (9.5, 0.0, 0.0), (3.0, 2.2, 0.0), (3.0, -2.2, 0.0)):
+        assert abs(_ground_z(m, d, x, y) - want) < 1e-3, (x, y)
+        assert abs(float(tt.hmap.height_at(np.array([x]), np.array([y]))[0]) - want) < 1e-6, (x, y)
+
+
+def test_the_stairs_probe_walks_himha_sims_walk_and_judges_a_crossing(tmp_path, monkeypatch):
+    """evaluate stairs: 0.5 m/s holding the start heading (the yaw command against its error);
+    with dock, D = 1 at the docking limit from 4 s for 5 s. Crossed is past the last
+    tread without a fall; a robot past |y| = 2 m has left the lane."""
+    def two_robots(out):
+        fallen, fall_step, tr = out
+        fallen[:] = [False, True]
+        fall_step[:] = [-1, 300]                   # robot 1 falls during the request
+        tr["xy"][:] = 0.0
+        tr["xy"][-1, 0] = [9.2, 0.1]               # robot 0 ends past the last tread
+        tr["xy"][250, 1] = [2.0, 2.3]              # robot 1 beside the stairs, then falls
+        tr["xy"][-1, 1] = [9.5, 0.0]               # and after its restart: not counted
+
+    look = lambda e: (float(e.commands[0, 0]), float(e.commands[0, 2]), float(e.docking[0]),  # noqa: E731
+                      float(_yaw_of(e)), float(e.spawn_yaw[0]))
+    V, net, seen = _spied_probe(tmp_path, monkeypatch, look, two_robots)
+    res = V.eval_stairs(net, tmp_path, n=2, step_m=0.12, dock=True)
+    assert res["crossed"] == 1 and res["falls"] == 1 and res["left_lane"] == 1
+    assert np.isclose(res["mean_furthest_m"], (9.2 + 2.0) / 2)
+    assert res["standing_through_request"] == 1
+    assert 0.0 < abs(seen[0][1][4]) <= 0.05      # the start heading, a little off the lane's
+    for t, (vx, wz, d, yaw, yaw0) in seen:
+        docking = 200 <= t < 450
+        assert d == float(docking) and vx == (0.3 if docking else 0.5)
+        lim = 0.2 if docking else 0.5
+        assert np.isclose(wz, np.clip(yaw0 - yaw, -lim, lim), atol=1e-9)
+    assert json.loads((tmp_path / "stairs_dock_12.json").read_text()) == res
+
+
+def _yaw_of(env):
+    from tools.train import evaluate as V
+    return V._yaw(env)[0]
+
+
 def test_sim2sim_runs_the_deployment_loop():
     from tools.train import sim2sim
     r = sim2sim.run(REPO_ROOT_POLICY, secs=0.3, vx=0.5)
