@@ -65,6 +65,10 @@ class RewardWeights:
     # strong stand_air (-1.5) took turning in place within 400 iterations every time: the
     # exponential yaw reward barely pulls a robot that stands still out of its standing gait
     turn_track: float = 0.0
+    # walking (a horizontal command), either D: |vy_cmd - v_y| in the body frame, linear. Stuck at
+    # a riser, the exponential tracking reward is near zero whatever the sideways speed, and a
+    # robot that slid sideways at 0.2 m/s walked off `himha sim`'s 4 m stairs lane (himha7 14600)
+    side_track: float = 0.0
     # D = 0 orientation prior against the terrain plane under the robot, not against gravity: a
     # walking robot's trunk follows the slope and only D = 1 asks for a level one
     follow_terrain: float = 0.0
@@ -756,6 +760,7 @@ class AliengoEnv:
         t["stand_air"] = w.stand_air * np.sum(~contact, 1) * ~moving
         t["dock_track"] = w.dock_track * np.sqrt(lin_err) * (d > 0.5)
         t["turn_track"] = w.turn_track * np.sqrt(yaw_err) * (yawing & ~walking)
+        t["side_track"] = w.side_track * np.abs(cmd[:, 1] - q["vel_b"][:, 1]) * walking
         t = {k: v * dt for k, v in t.items()}
         self._lin_err = lin_err
         return sum(t.values()), t

@@ -315,7 +315,7 @@ ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max
                "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns",
                "stair_tread_m", "stand_cmd_s", "turn_after_stand_prob")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel", "stand_air",
-                  "dock_track", "turn_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits")
+                  "dock_track", "turn_track", "side_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits")
 
 
 PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m", "stair_tread_m", "stand_cmd_s")
@@ -387,6 +387,9 @@ def parser() -> argparse.ArgumentParser:
                     help="weight of the D = 1 penalty on the horizontal speed error, linear (negative)")
     ap.add_argument("--turn-track", type=float, default=None,
                     help="weight of the penalty on the yaw rate error when turning in place, linear, either D"
+                         " (negative)")
+    ap.add_argument("--side-track", type=float, default=None,
+                    help="weight of the penalty on the sideways speed error when walking, linear, either D"
                          " (negative)")
     ap.add_argument("--feet-swing-height", type=float, default=None,
                     help="weight of the penalty on a swinging foot's height error above the terrain (negative)")

@@ -468,6 +468,21 @@ def test_turning_in_place_pays_for_its_yaw_rate_error_linearly():
     assert np.allclose(terms["turn_track"], [-1.0 * env.dt, -1.0 * env.dt, 0.0, 0.0])
 
 
+def test_walking_pays_for_its_sideways_speed_error_linearly():
+    """A robot told to walk forward that slides sideways at 0.2 m/s pays 0.2 x the weight, with
+    either D; one that walks straight pays nothing, nor does one turning in place or standing."""
+    cfg = EnvConfig(num_envs=5, num_models=1, terrain="flat", randomise=False, default_start_prob=1.0)
+    cfg.rewards.side_track = -2.0
+    env = AliengoEnv(cfg, seed=0, nthread=1)
+    q = env._quantities()
+    vel = np.zeros((5, 3))
+    vel[:, 1] = [-0.2, 0.2, 0.0, -0.2, -0.2]
+    env.commands[:] = [[0.5, 0, 0], [0.3, 0, 0], [0.5, 0, 0], [0, 0, 0.5], [0, 0, 0]]
+    env.docking[:] = [0.0, 1.0, 0.0, 0.0, 0.0]
+    terms = env._rewards(dict(q, vel_b=vel))[1]
+    assert np.allclose(terms["side_track"], [-0.4 * env.dt, -0.4 * env.dt, 0.0, 0.0, 0.0])
+
+
 def test_a_robot_that_stood_is_told_to_turn_in_place_and_its_stand_is_short():
     """With turn_after_stand_prob 1, every episode past its start whose command was zero turns in
     place at its next command (0.2 rad/s or more); a zero command lasts stand_cmd_s, the others the
