@@ -619,7 +619,8 @@ class AliengoEnv:
         next_vel = q["vel_b"] * O.LIN_VEL_SCALE
         ids = np.nonzero(done)[0]
         info = {"timeout": timeout.copy(), "next_clean_obs": next_clean, "next_vel": next_vel,
-                "prev_xy": q["qpos"][:, :2].copy(), "prev_vel_b": q["vel_b"]}
+                "prev_xy": q["qpos"][:, :2].copy(), "prev_vel_b": q["vel_b"],
+                "fall_causes": {k: np.array(v, bool) for k, v in self.fall_causes.items()}}
         self._last_q = q  # this step's quantities, before any reset (for evaluation)
         if len(ids):
             self._log_episodes(ids)
@@ -794,12 +795,19 @@ class AliengoEnv:
 
     def _terminations(self, q):
         timeout = self.ep_len >= self.max_ep
-        fell = q["trunk_contact"] | (q["grav"][:, 2] > -0.5) | (self._height < 0.12)
         if self.cfg.trip_joint_speed:
-            trip = self._speed_trips(q)
-            self.speed_trips = trip
-            fell = fell | trip
+            self.speed_trips = self._speed_trips(q)
+        self.fall_causes = self._fall_causes(q)
+        fell = np.logical_or.reduce(list(self.fall_causes.values()))
         return fell | timeout, timeout & ~fell
+
+    def _fall_causes(self, q) -> dict:
+        """Each way an episode ends as a fall, per robot: the trunk touched something, tipped
+        past 60 degrees, sank below 0.12 m, or (trip_joint_speed) a joint stayed too fast."""
+        causes = {"trunk_contact": q["trunk_contact"], "tipped": q["grav"][:, 2] > -0.5, "low": self._height < 0.12}
+        if self.cfg.trip_joint_speed:
+            causes["speed_trip"] = self.speed_trips
+        return causes
 
     def _log_episodes(self, ids):
         secs = np.maximum(self.ep_len[ids], 1) * self.dt

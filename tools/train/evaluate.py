@@ -81,6 +81,7 @@ class Rollout:
         env = self.env
         fallen = np.zeros(env.num_envs, bool)
         fall_step = np.full(env.num_envs, -1)
+        self.fall_causes = [None] * env.num_envs   # what ended each robot's first fall
         hist, _ = env.observations()
         # the first observation must see the schedule's first command
         schedule(0, env)
@@ -97,6 +98,8 @@ class Rollout:
             q = env._last_q
             new_fall = done & ~fallen
             fall_step[new_fall] = t
+            for i in np.flatnonzero(new_fall):
+                self.fall_causes[i] = [k for k, v in info["fall_causes"].items() if v[i]]
             fallen |= done
             for k in traces:
                 if k == "est_vel":
@@ -113,10 +116,11 @@ class Rollout:
         return fallen, fall_step, {k: np.array(v) for k, v in traces.items()}
 
 
-def fall_report(fall_step, tr, before_s=0.2):
+def fall_report(fall_step, tr, causes=None, before_s=0.2):
     """When and how each fallen robot fell, from a rollout's "grav" and "xy" traces: the time (s),
-    where the trunk was, and its tilt before_s earlier (a level trunk that then falls was rolled
-    over by its legs or the terrain, not tipped by a tilt that grew)."""
+    where the trunk was, its tilt before_s earlier (a level trunk that then falls was rolled
+    over by its legs or the terrain, not tipped by a tilt that grew) and, given the rollout's
+    causes, what ended the run (AliengoEnv._fall_causes: a speed trip is the supervisor's)."""
     back = int(round(before_s / 0.02))
     report = []
     for i in np.flatnonzero(fall_step >= 0):
@@ -125,6 +129,8 @@ def fall_report(fall_step, tr, before_s=0.2):
         report.append({"robot": int(i), "t_s": round(t * 0.02, 2),
                        "x_m": round(float(tr["xy"][t, i, 0]), 2), "y_m": round(float(tr["xy"][t, i, 1]), 2),
                        f"abs_gxy_{before_s:g}s_before": round(float(np.hypot(g[0], g[1])), 3)})
+        if causes is not None:
+            report[-1]["cause"] = causes[i]
     return report
 
 
@@ -217,7 +223,8 @@ def eval_slope(net, out: Path, n=8, deg=15.0):
         dock = t_on <= t < t_off
         _set(e, 0.3 if dock else 0.5, 0.0, 0.0, 1.0 if dock else 0.0)
 
-    fallen, fall_step, tr = Rollout(net, env).run(int(15 / 0.02), sched, ["grav", "vel_b", "xy"])
+    rollout = Rollout(net, env)
+    fallen, fall_step, tr = rollout.run(int(15 / 0.02), sched, ["grav", "vel_b", "xy"])
     g = tr["grav"]
     on_slope = tr["xy"][..., 0] > 2.0   # all four feet past the foot of the slope
     dock_w = slice(t_on + 50, t_off)   # from 1 s after D = 1
@@ -232,7 +239,7 @@ def eval_slope(net, out: Path, n=8, deg=15.0):
            "D1_mean_vx": float(tr["vel_b"][dock_w][..., 0].mean()),
            # sideways drift on a zero yaw command (the map is terrain.FIG5_WIDTH_M wide)
            "max_abs_y_m": float(np.abs(tr["xy"][..., 1]).max()),
-           "fell": fall_report(fall_step, tr)}
+           "fell": fall_report(fall_step, tr, rollout.fall_causes)}
     print("slope", json.dumps(res), flush=True)
     tag = "" if deg == 15.0 else f"_{deg:g}"
     np.savez_compressed(out / f"slope{tag}_trace.npz", grav=g.astype(np.float32), x=tr["xy"][..., 0].astype(np.float32))
@@ -250,8 +257,8 @@ def eval_slope_stand(net, out: Path, n=8, deg=15.0, walk_s=12.0, stand_s=25.0):
     def sched(t, e):
         _set(e, 0.3 if t < stop else 0.0, 0.0, 0.0, 1.0 if 200 <= t < 400 else 0.0)
 
-    fallen, fall_step, tr = Rollout(net, env).run(stop + int(stand_s / 0.02), sched,
-                                                  ["xy", "vel_b", "yaw", "contact", "grav"])
+    rollout = Rollout(net, env)
+    fallen, fall_step, tr = rollout.run(stop + int(stand_s / 0.02), sched, ["xy", "vel_b", "yaw", "contact", "grav"])
     still = slice(stop + 250, None)
     speed = np.linalg.norm(tr["vel_b"][still][..., :2], axis=-1)
     moved = np.linalg.norm(tr["xy"][-1] - tr["xy"][stop], axis=-1)
@@ -266,7 +273,7 @@ def eval_slope_stand(net, out: Path, n=8, deg=15.0, walk_s=12.0, stand_s=25.0):
            "four_feet_down_frac_standing": float((tr["contact"][still].sum(-1) == 4).mean()),
            # `himha sim`'s scene is a 4 m wide lane: past |y| = 2 m its robot walks off the side
            "max_abs_y_m": float(np.abs(tr["xy"][..., 1]).max()),
-           "fell": fall_report(fall_step, tr)}
+           "fell": fall_report(fall_step, tr, rollout.fall_causes)}
     print("stand", json.dumps(res), flush=True)
     (out / f"stand_{deg:g}.json").write_text(json.dumps(res, indent=1))
     return res
@@ -331,7 +338,8 @@ def eval_stairs(net, out: Path, n=16, step_m=0.12, secs=24.0, dock=False, seed=0
         _set(e, DOCK_VX_MAX if docking else STAIRS_VX, 0.0, wz, float(docking))
 
     steps = int(secs / 0.02)
-    fallen, fall_step, tr = Rollout(net, env).run(steps, sched, ["xy", "grav"])
+    rollout = Rollout(net, env)
+    fallen, fall_step, tr = rollout.run(steps, sched, ["xy", "grav"])
     # what each robot did before it fell (the env then starts it again)
     alive = np.arange(steps)[:, None] < np.where(fall_step >= 0, fall_step + 1, steps)[None, :]
     x = np.where(alive, tr["xy"][..., 0], -np.inf)
@@ -341,7 +349,7 @@ def eval_stairs(net, out: Path, n=16, step_m=0.12, secs=24.0, dock=False, seed=0
            "mean_furthest_m": float(x.max(0).mean()),
            "left_lane": int(out_of_lane.any(0).sum()),
            "max_abs_y_m": float(np.abs(np.where(alive, tr["xy"][..., 1], 0.0)).max()),
-           "fell": fall_report(fall_step, tr)}
+           "fell": fall_report(fall_step, tr, rollout.fall_causes)}
     if dock:
         w = slice(t_on + 50, t_off)
         up = fall_step < 0

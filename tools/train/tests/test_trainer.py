@@ -198,6 +198,20 @@ def test_evaluation_protocols_run(tmp_path):
     assert np.all(e.docking == 1.0)
 
 
+def test_a_rollout_says_what_ended_each_fall(tmp_path):
+    """A robot upside down at the start falls at the first step, and the rollout names the cause
+    (the trunk past 60 degrees); a standing one does not fall."""
+    from tools.train import evaluate as V
+    runner = Runner(_small_env(), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    net = V.load_policy(runner.save(tmp_path / "model_0.pt"))
+    e = V.eval_env(2)
+    e.state[1, 4:8] = [0.0, 1.0, 0.0, 0.0]      # qpos quaternion (w, x, y, z): rolled over
+    rollout = V.Rollout(net, e)
+    fallen, fall_step, _ = rollout.run(3, lambda t, env: V._set(env))
+    assert list(fallen) == [False, True] and fall_step[1] == 0
+    assert rollout.fall_causes[0] is None and "tipped" in rollout.fall_causes[1]
+
+
 def _spied_probe(tmp_path, monkeypatch, look, doctor=None):
     """evaluate with an untrained policy and its rollouts spied on: seen gets (t, look(env)) at
     each schedule call; doctor(out) may rewrite a rollout's traces."""
@@ -262,7 +276,8 @@ def test_the_slope_probe_says_when_where_and_how_level_each_fall_was(tmp_path, m
     V, net, _ = _spied_probe(tmp_path, monkeypatch, lambda e: None, one_falls)
     res = V.eval_slope(net, tmp_path, n=2, deg=10.0)
     assert res["falls"] == 1
-    assert res["fell"] == [{"robot": 1, "t_s": 0.8, "x_m": 2.5, "y_m": -0.3, "abs_gxy_0.2s_before": 0.05}]
+    assert [{k: v for k, v in f.items() if k != "cause"} for f in res["fell"]] == \
+        [{"robot": 1, "t_s": 0.8, "x_m": 2.5, "y_m": -0.3, "abs_gxy_0.2s_before": 0.05}]
     assert json.loads((tmp_path / "slope_10.json").read_text())["fell"] == res["fell"]
 
 
@@ -1068,6 +1083,8 @@ def test_speed_trips_end_evaluation_runs_as_the_supervisor_would(tmp_path, monke
     e._rewards(q)
     done, timeout = e._terminations(q)
     assert list(done & ~timeout) == [False, True]
+    # and the fall report says so: the supervisor's trip, not a fall of the trunk
+    assert list(e.fall_causes["speed_trip"]) == [False, True] and not e.fall_causes["tipped"].any()
     runner = Runner(_small_env(), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
     net = V.load_policy(runner.save(tmp_path / "model_0.pt"))
     res = V.eval_terrain(net, tmp_path, {"columns": ["rough"], "levels": 2}, levels=(1,), per_type=1)
