@@ -309,12 +309,13 @@ def eval_fig5(net, out: Path, n=8):
     return res
 
 
-# `himha sim`'s stairs walk (tools/sim_eval.py): the heading held by a proportional yaw command
+# `himha sim`'s stairs walk (tools/sim_eval.py): the heading held by a proportional yaw command,
+# capped at 0.5 rad/s and, while docking, at the deployment's limits (EnvConfig's dock_* mirror them)
 STAIRS_VX = 0.5
 STAIRS_HEADING_GAIN = 1.0          # rad/s per rad of heading error
-STAIRS_WZ_MAX = (0.5, 0.2)         # rad/s, with D = 0 and while docking
-DOCK_VX_MAX = 0.3                  # the deployment's docking speed limit, m/s
-STAIRS_END_X_M = T.SIM_STAIRS_GAP_M + 20 * T.SIM_TREAD_M   # past the last tread: crossed
+DOCK_VX_MAX, DOCK_WZ_MAX = EnvConfig.dock_vx[1], EnvConfig.dock_wz
+STAIRS_WZ_MAX = (0.5, DOCK_WZ_MAX)
+STAIRS_END_X_M = T.SIM_STAIRS_GAP_M + 2 * T.SIM_TREADS_PER_SIDE * T.SIM_TREAD_M   # past the last tread
 
 
 def eval_stairs(net, out: Path, n=16, step_m=0.12, secs=24.0, dock=False, seed=0):
@@ -352,10 +353,9 @@ def eval_stairs(net, out: Path, n=16, step_m=0.12, secs=24.0, dock=False, seed=0
            "fell": fall_report(fall_step, tr, rollout.fall_causes)}
     if dock:
         w = slice(t_on + 50, t_off)
-        up = fall_step < 0
-        up |= fall_step >= t_off
+        up = (fall_step < 0) | (fall_step >= t_off)
         g = np.abs(tr["grav"][w][:, up])
-        res.update({"mean_x_at_request_m": float(tr["xy"][t_on, :, 0].mean()),
+        res.update({"mean_x_at_request_m": float(tr["xy"][t_on, alive[t_on], 0].mean()) if alive[t_on].any() else None,
                     "standing_through_request": int(up.sum()),
                     "D1_mean_abs_gx_after_1s": float(g[..., 0].mean()) if up.any() else None,
                     "D1_mean_abs_gy_after_1s": float(g[..., 1].mean()) if up.any() else None})

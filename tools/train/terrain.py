@@ -315,9 +315,10 @@ FIG5_WIDTH_M = 12.0
 SIM_LANE_M = 4.0         # `himha sim`'s terrain pieces are this wide (src/scene.rs LANE_WIDTH_M)
 SIM_TREAD_M = 0.40       # its stairs' tread
 SIM_STAIRS_GAP_M = 1.0   # its terrain starts this far ahead of the robot's start
+SIM_TREADS_PER_SIDE = 10
 
 
-def sim_stairs(step_m: float, treads_per_side: int = 10) -> TrainingTerrain:
+def sim_stairs(step_m: float, treads_per_side: int = SIM_TREADS_PER_SIDE) -> TrainingTerrain:
     """`himha sim`'s `stairs:<cm>` scene (src/scene.rs): from x = SIM_STAIRS_GAP_M, treads of
     SIM_TREAD_M at 1..=10 step heights up, then 9..=0 down, each a solid box from the floor,
     SIM_LANE_M wide about y = 0; beside and beyond it the floor. The robot starts at the origin."""
