@@ -619,8 +619,7 @@ class AliengoEnv:
         next_vel = q["vel_b"] * O.LIN_VEL_SCALE
         ids = np.nonzero(done)[0]
         info = {"timeout": timeout.copy(), "next_clean_obs": next_clean, "next_vel": next_vel,
-                "prev_xy": q["qpos"][:, :2].copy(), "prev_vel_b": q["vel_b"],
-                "fall_causes": {k: np.array(v, bool) for k, v in self.fall_causes.items()}}
+                "prev_xy": q["qpos"][:, :2].copy(), "prev_vel_b": q["vel_b"]}
         self._last_q = q  # this step's quantities, before any reset (for evaluation)
         if len(ids):
             self._log_episodes(ids)
@@ -797,7 +796,7 @@ class AliengoEnv:
         timeout = self.ep_len >= self.max_ep
         if self.cfg.trip_joint_speed:
             self.speed_trips = self._speed_trips(q)
-        self.fall_causes = self._fall_causes(q)
+        self.fall_causes = self._fall_causes(q)   # this step's, kept through the resets (evaluation)
         fell = np.logical_or.reduce(list(self.fall_causes.values()))
         return fell | timeout, timeout & ~fell
 

@@ -99,7 +99,7 @@ class Rollout:
             new_fall = done & ~fallen
             fall_step[new_fall] = t
             for i in np.flatnonzero(new_fall):
-                self.fall_causes[i] = [k for k, v in info["fall_causes"].items() if v[i]]
+                self.fall_causes[i] = [k for k, v in env.fall_causes.items() if v[i]]
             fallen |= done
             for k in traces:
                 if k == "est_vel":
