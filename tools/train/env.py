@@ -165,6 +165,10 @@ class EnvConfig:
     # with the trunk along the ground, at D = 0's speeds, beyond what the terrain curriculum reached
     slope_walk_prob: float = 0.0
     dock_slope_max_level: int = 5        # 5 of 9: 0.33 rise per metre, 18 degrees
+    # a docking episode of a stairs column started at the level its D = 0 episodes reached
+    # (not its own docking level, which moves up only where it levelled and so stays near the
+    # flat row): requests come on steps it can climb; its level is left alone at its end
+    dock_stairs_prob: float = 0.0
     stand_prob: float = 0.1
     straight_prob: float = 0.4
     turn_prob: float = 0.1
@@ -210,6 +214,7 @@ class AliengoEnv:
         self.hmap = self.terrain.hmap
         # where a docking episode may be placed on a slope flank
         self.slope_cols = [i for i, k in enumerate(self.terrain.columns) if k in ("slope", "rough_slope")]
+        self.stairs_col = np.array([k in ("stairs_up", "stairs_down") for k in self.terrain.columns])
         ground = self.hmap if self.terrain.collision is None else self.terrain.collision
         self.models, self.minfo = M.build_models(
             None if cfg.terrain == "flat" else ground, cfg.num_models, self.rng, M.Randomisation() if cfg.randomise else None,
@@ -272,6 +277,7 @@ class AliengoEnv:
         self.dock_level = np.zeros(E, dtype=np.int64)   # the level of docking episodes (<= level)
         self.on_flank = np.zeros(E, bool)
         self.on_flat = np.zeros(E, bool)
+        self.on_dock_stairs = np.zeros(E, bool)   # a docking episode at its column's D = 0 level
         self.heading_mode = np.zeros(E, bool)
         self.stopped = np.zeros(E, bool)     # a heading-mode flank episode that has stopped
         self.heading = np.zeros(E)
@@ -397,6 +403,10 @@ class AliengoEnv:
         ramp = min(1.0, self.cmd_progress / 0.5)
         p_dock = c.dock_episode_prob_early + ramp * (c.dock_episode_prob - c.dock_episode_prob_early)
         self.dock_enabled[ids] = self.rng.random(n) < p_dock
+        self.on_dock_stairs[ids] = False
+        if c.dock_stairs_prob > 0 and c.terrain == "curriculum" and self.spawn_xy is None:
+            self.on_dock_stairs[ids] = (self.dock_enabled[ids] & self.stairs_col[self.col[ids]]
+                                        & (self.rng.random(n) < c.dock_stairs_prob))
         cx, cy = self.terrain.tile_centre(self.episode_level(ids), self.col[ids])
         yaw = self.rng.uniform(-np.pi, np.pi, n) if self.spawn_yaw is None else self.spawn_yaw[ids]
         if self.spawn_xy is not None:
@@ -415,7 +425,7 @@ class AliengoEnv:
         if (c.dock_slope_prob > 0 or c.slope_walk_prob > 0) and c.terrain == "curriculum" \
                 and self.spawn_xy is None and slope_cols:
             p_flank = np.where(self.dock_enabled[ids], c.dock_slope_prob, c.slope_walk_prob)
-            sel = self.rng.random(n) < p_flank
+            sel = (self.rng.random(n) < p_flank) & ~self.on_dock_stairs[ids]
             k = int(sel.sum())
             if k:
                 top = min(c.dock_slope_max_level, self.terrain.levels - 1)
@@ -427,7 +437,7 @@ class AliengoEnv:
                 self.on_flank[ids[sel]] = True
         if c.terrain == "curriculum" and self.spawn_xy is None:
             # flat row 0 of the same column
-            flat = ~self.on_flank[ids] & (self.rng.random(n) < c.flat_prob)
+            flat = ~self.on_flank[ids] & ~self.on_dock_stairs[ids] & (self.rng.random(n) < c.flat_prob)
             cx[flat] -= self.episode_level(ids[flat]) * T.TILE
             self.on_flat[ids[flat]] = True
             tile = ~self.on_flank[ids] & ~flat
@@ -502,8 +512,10 @@ class AliengoEnv:
         return self.hmap.height_at(np.asarray(x)[:, None] + ox.ravel(), np.asarray(y)[:, None] + oy.ravel()).max(1)
 
     def episode_level(self, ids):
-        """The tile level of the episode an env starts: docking episodes have their own."""
-        return np.where(self.dock_enabled[ids], self.dock_level[ids], self.level[ids])
+        """The tile level of the episode an env starts: docking episodes have their own (but
+        those placed at their column's D = 0 level)."""
+        own = self.dock_enabled[ids] & ~self.on_dock_stairs[ids]
+        return np.where(own, self.dock_level[ids], self.level[ids])
 
     def _curriculum(self, ids):
         """Terrain levels at the end of an episode (legged_gym's rule, conditioned on D); the very
@@ -513,7 +525,8 @@ class AliengoEnv:
         far as its commands asked (after a fall, as if they had run on to the episode's end). A
         docking episode moves its own level, which stays at or below the env's D = 0 level, and
         moves up only if it also held the trunk level from 1 s after each request. Episodes placed
-        elsewhere (a slope flank, the flat row) and the partial first ones leave the levels alone."""
+        elsewhere (a slope flank, the flat row, a docking episode at the D = 0 level of the
+        stairs) and the partial first ones leave the levels alone."""
         if self.cfg.terrain in ("flat", "custom") or not hasattr(self, "_started"):
             self._started = True
             return
@@ -525,7 +538,7 @@ class AliengoEnv:
         settled = self.dock_time[ids] > 1.0
         tilt = self.dock_tilt[ids] / np.maximum(self.dock_time[ids], 1e-6)
         up &= ~dock | ~settled | (tilt < c.dock_level_tilt)
-        counted = ~(self.on_flank[ids] | self.on_flat[ids]) & self.whole[ids]
+        counted = ~(self.on_flank[ids] | self.on_flat[ids] | self.on_dock_stairs[ids]) & self.whole[ids]
         up &= counted
         down &= counted
         if self.on_judged is not None and counted.any():
@@ -820,6 +833,10 @@ class AliengoEnv:
         if len(sl):
             tilt = np.sqrt(self.dock_tilt[sl] / self.dock_time[sl])
             self.episode_log.setdefault("dock_slope_gxy", []).extend(tilt.tolist())
+        st = ids[self.on_dock_stairs[ids] & (self.dock_time[ids] > 1.0)]
+        if len(st):
+            tilt = np.sqrt(self.dock_tilt[st] / self.dock_time[st])
+            self.episode_log.setdefault("dock_stairs_gxy", []).extend(tilt.tolist())
 
     def pop_episode_log(self) -> dict:
         out = {k: float(np.mean(v)) for k, v in self.episode_log.items() if v}

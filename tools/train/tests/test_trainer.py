@@ -372,6 +372,36 @@ def test_docking_episodes_placed_on_slope_flanks():
     assert (env.ep_len == 10).all(), "a robot placed on a slope fell at once"
 
 
+def test_docking_episodes_on_stairs_start_at_the_d_0_level():
+    """With dock_stairs_prob 1 a docking episode of a stairs column starts on the tile its D = 0
+    episodes reached (not on its own docking level), on the steps it walks into; its end leaves
+    both levels alone. Docking episodes of other columns keep their own level."""
+    cols = ["stairs_up", "stairs_down", "slope"]
+    cfg = EnvConfig(num_envs=48, num_models=1, terrain="curriculum", levels=6, columns=cols,
+                    dock_episode_prob=1.0, dock_episode_prob_early=1.0, dock_stairs_prob=1.0,
+                    flat_prob=1.0, randomise=False)
+    env = AliengoEnv(cfg, seed=3, nthread=1)
+    env.level[:] = 4
+    env.dock_level[:] = 1
+    env.max_level = 5
+    env.whole[:] = True
+    env.max_dist[:] = 8.0            # far enough to be promoted, were it judged
+    env.reset_idx(np.arange(48))
+    stairs = env.stairs_col[env.col]
+    assert stairs.any() and (~stairs).any()
+    assert (env.on_dock_stairs == stairs).all()
+    assert (env.level == 4).all() and (env.dock_level == 1).all()   # left alone at the end
+    x = env.state[:, 1]
+    h = env.hmap
+    lv = ((x - h.x0 - T.BORDER) // T.TILE).astype(int)
+    assert (lv[stairs] == 4).all(), lv[stairs]       # the D = 0 level, not the flat row
+    assert (lv[~stairs] == 0).all(), lv[~stairs]     # flat_prob 1 puts the others on the flat row
+    # the stairs go on around the start: within 2 m of it the ground is stepped
+    y = env.state[:, 2]
+    ring = [h.height_at(x + dx, y) for dx in (-2.0, -1.0, 1.0, 2.0)]
+    assert (np.ptp(np.stack(ring), axis=0)[stairs] > 0.05).all()
+
+
 def test_episodes_without_docking_walk_on_slope_flanks_with_d_0():
     """slope_walk_prob places the episodes that have no docking request on the slope flanks, and
     they keep D = 0 there; dock_slope_prob alone leaves them on their curriculum tiles."""
