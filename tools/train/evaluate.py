@@ -70,6 +70,12 @@ def _yaw(env):
     return np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
 
 
+def _hold_heading(env, yaw0, gain, lim):
+    """A proportional yaw-rate command (rad/s) back to the heading yaw0, capped at lim."""
+    err = yaw0 - _yaw(env)
+    return np.clip(gain * np.arctan2(np.sin(err), np.cos(err)), -lim, lim)
+
+
 class Rollout:
     """Run the deterministic policy; commands/D set by a callback per policy step."""
 
@@ -141,6 +147,15 @@ def _set(env, vx=0.0, vy=0.0, wz=0.0, d=0.0):
     env.docking[:] = d
 
 
+# `himha sim`'s stairs walk (tools/sim_eval.py): the heading held by a proportional yaw command,
+# capped at 0.5 rad/s and, while docking, at the deployment's limits (EnvConfig's dock_* mirror them)
+STAIRS_VX = 0.5
+STAIRS_HEADING_GAIN = 1.0          # rad/s per rad of heading error
+DOCK_VX_MAX, DOCK_WZ_MAX = EnvConfig.dock_vx[1], EnvConfig.dock_wz
+STAIRS_WZ_MAX = (0.5, DOCK_WZ_MAX)
+STAIRS_END_X_M = T.SIM_STAIRS_GAP_M + 2 * T.SIM_TREADS_PER_SIDE * T.SIM_TREAD_M   # past the last tread
+
+
 def eval_walk(net, out: Path, n=8, secs=20.0):
     res = {}
     steps = int(secs / 0.02)
@@ -190,10 +205,25 @@ def eval_walk(net, out: Path, n=8, secs=20.0):
         res[name] = {"D": d, "falls": int(fallen.sum()), "runs": n, "mean_speed_mps": float(speed.mean()),
                      "max_run_mean_speed_mps": float(speed.mean(0).max())}
         print(name, json.dumps(res[name]), flush=True)
+    res["forward_0.5_heading_held"] = eval_lateral_drift(net, n)
+    print("forward_0.5_heading_held", json.dumps(res["forward_0.5_heading_held"]), flush=True)
     res["yaw_0.5_after_stand"] = eval_turn_after_stand(net, n, secs=secs)
     print("yaw_0.5_after_stand", json.dumps(res["yaw_0.5_after_stand"]), flush=True)
     (out / "walk.json").write_text(json.dumps(res, indent=1))
     return res
+
+
+def eval_lateral_drift(net, n=8, secs=16.0):
+    """Walking straight at 0.5 m/s with the heading held (as `himha sim`'s stairs walk does, on
+    flat ground): how far each robot ends up to its side (m, + left). A drift of a few cm/s that
+    the tracking reward hardly sees takes a robot off a 4 m stairs lane."""
+    env = eval_env(n, spawn_yaw=0.0)
+    sched = lambda t, e: _set(e, STAIRS_VX, 0.0, _hold_heading(e, 0.0, STAIRS_HEADING_GAIN, STAIRS_WZ_MAX[0]))  # noqa: E731
+    fallen, _, tr = Rollout(net, env).run(int(secs / 0.02), sched, ["xy"])
+    dy = tr["xy"][-1, :, 1] - tr["xy"][0, :, 1]
+    return {"command": [STAIRS_VX, 0.0, 0.0], "secs": secs, "falls": int(fallen.sum()), "runs": n,
+            "mean_x_m": float((tr["xy"][-1, :, 0] - tr["xy"][0, :, 0]).mean()),
+            "lateral_drift_m": [float(v) for v in dy], "mean_lateral_drift_m": float(dy.mean())}
 
 
 def eval_turn_after_stand(net, n=8, still_s=3.0, secs=20.0, settle_s=5.0):
@@ -309,15 +339,6 @@ def eval_fig5(net, out: Path, n=8):
     return res
 
 
-# `himha sim`'s stairs walk (tools/sim_eval.py): the heading held by a proportional yaw command,
-# capped at 0.5 rad/s and, while docking, at the deployment's limits (EnvConfig's dock_* mirror them)
-STAIRS_VX = 0.5
-STAIRS_HEADING_GAIN = 1.0          # rad/s per rad of heading error
-DOCK_VX_MAX, DOCK_WZ_MAX = EnvConfig.dock_vx[1], EnvConfig.dock_wz
-STAIRS_WZ_MAX = (0.5, DOCK_WZ_MAX)
-STAIRS_END_X_M = T.SIM_STAIRS_GAP_M + 2 * T.SIM_TREADS_PER_SIDE * T.SIM_TREAD_M   # past the last tread
-
-
 def eval_stairs(net, out: Path, n=16, step_m=0.12, secs=24.0, dock=False, seed=0):
     """`himha sim`'s stairs:<cm> scene and walk (sim_eval's stairs, with dock=True its
     stairs_dock): 10 steps up and 10 down on a 4 m lane from 1 m ahead, walked at 0.5 m/s for
@@ -333,9 +354,7 @@ def eval_stairs(net, out: Path, n=16, step_m=0.12, secs=24.0, dock=False, seed=0
 
     def sched(t, e):
         docking = dock and t_on <= t < t_off
-        err = yaw0 - _yaw(e)
-        lim = STAIRS_WZ_MAX[int(docking)]
-        wz = np.clip(STAIRS_HEADING_GAIN * np.arctan2(np.sin(err), np.cos(err)), -lim, lim)
+        wz = _hold_heading(e, yaw0, STAIRS_HEADING_GAIN, STAIRS_WZ_MAX[int(docking)])
         _set(e, DOCK_VX_MAX if docking else STAIRS_VX, 0.0, wz, float(docking))
 
     steps = int(secs / 0.02)

@@ -325,6 +325,26 @@ def test_the_stairs_probe_walks_himha_sims_walk_and_judges_a_crossing(tmp_path, 
     assert json.loads((tmp_path / "stairs_dock_12.json").read_text()) == res
 
 
+def test_the_drift_probe_walks_straight_holding_the_heading_and_reports_metres_to_the_side(tmp_path, monkeypatch):
+    """evaluate walk's forward_0.5_heading_held: 0.5 m/s, the yaw command against the heading
+    error (capped at 0.5 rad/s); each robot's end y minus its start y, + to its left."""
+    def drifting(out):
+        tr = out[2]
+        tr["xy"][:] = 0.0
+        tr["xy"][0, :, 1] = [0.1, -0.2]
+        tr["xy"][-1, :, 0] = [7.0, 8.0]
+        tr["xy"][-1, :, 1] = [-0.5, 0.3]
+
+    look = lambda e: (float(e.commands[0, 0]), float(e.commands[0, 2]), float(_yaw_of(e)))  # noqa: E731
+    V, net, seen = _spied_probe(tmp_path, monkeypatch, look, drifting)
+    res = V.eval_lateral_drift(net, n=2, secs=0.4)
+    assert np.allclose(res["lateral_drift_m"], [-0.6, 0.5]) and np.isclose(res["mean_lateral_drift_m"], -0.05)
+    assert np.isclose(res["mean_x_m"], 7.5) and res["falls"] == 0
+    assert len(seen) >= 20                       # 0.4 s of policy steps
+    for _, (vx, wz, yaw) in seen:
+        assert vx == 0.5 and np.isclose(wz, np.clip(-yaw, -0.5, 0.5), atol=1e-9)
+
+
 def _yaw_of(env):
     from tools.train import evaluate as V
     return V._yaw(env)[0]
