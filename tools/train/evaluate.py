@@ -413,10 +413,8 @@ def eval_table1(net, out: Path, runs=32, max_s=140.0):
         def sched(t, e):
             ts = t * 0.02
             dock = (ts % 8.0) >= 5.0  # 5 s walking, then 3 s docking
-            yaw = _yaw(e)
-            y = e.state[:, 2]
-            head = np.clip(-0.5 * y, -0.4, 0.4)
-            wz = np.clip(2.0 * (head - yaw), -0.5, 0.5)
+            head = np.clip(-0.5 * e.state[:, 2], -0.4, 0.4)    # back towards the track's centre line
+            wz = _hold_heading(e, head, 2.0, 0.5)
             e.commands[:, 0] = 0.3 if dock else 0.8
             e.commands[:, 1] = 0.0
             e.commands[:, 2] = wz
