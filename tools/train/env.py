@@ -169,6 +169,9 @@ class EnvConfig:
     # (not its own docking level, which moves up only where it levelled and so stays near the
     # flat row): requests come on steps it can climb; its level is left alone at its end
     dock_stairs_prob: float = 0.0
+    # ... or, if set, at a level drawn from 1..dock_stairs_max_level (the D = 0 level of a stairs
+    # column is an equilibrium of its promotions and demotions, below the steps it can climb)
+    dock_stairs_max_level: int | None = None
     stand_prob: float = 0.1
     straight_prob: float = 0.4
     turn_prob: float = 0.1
@@ -277,7 +280,8 @@ class AliengoEnv:
         self.dock_level = np.zeros(E, dtype=np.int64)   # the level of docking episodes (<= level)
         self.on_flank = np.zeros(E, bool)
         self.on_flat = np.zeros(E, bool)
-        self.on_dock_stairs = np.zeros(E, bool)   # a docking episode at its column's D = 0 level
+        self.on_dock_stairs = np.zeros(E, bool)   # a docking episode placed on a stairs tile
+        self.dock_stairs_level = np.zeros(E, dtype=np.int64)   # ... at this level
         self.heading_mode = np.zeros(E, bool)
         self.stopped = np.zeros(E, bool)     # a heading-mode flank episode that has stopped
         self.heading = np.zeros(E)
@@ -407,6 +411,11 @@ class AliengoEnv:
         if c.dock_stairs_prob > 0 and c.terrain == "curriculum" and self.spawn_xy is None:
             self.on_dock_stairs[ids] = (self.dock_enabled[ids] & self.stairs_col[self.col[ids]]
                                         & (self.rng.random(n) < c.dock_stairs_prob))
+            if c.dock_stairs_max_level is None:
+                self.dock_stairs_level[ids] = self.level[ids]
+            else:
+                top = min(c.dock_stairs_max_level, self.terrain.levels - 1)
+                self.dock_stairs_level[ids] = self.rng.integers(1, top + 1, n)
         cx, cy = self.terrain.tile_centre(self.episode_level(ids), self.col[ids])
         yaw = self.rng.uniform(-np.pi, np.pi, n) if self.spawn_yaw is None else self.spawn_yaw[ids]
         if self.spawn_xy is not None:
@@ -512,10 +521,10 @@ class AliengoEnv:
         return self.hmap.height_at(np.asarray(x)[:, None] + ox.ravel(), np.asarray(y)[:, None] + oy.ravel()).max(1)
 
     def episode_level(self, ids):
-        """The tile level of the episode an env starts: docking episodes have their own (but
-        those placed at their column's D = 0 level)."""
-        own = self.dock_enabled[ids] & ~self.on_dock_stairs[ids]
-        return np.where(own, self.dock_level[ids], self.level[ids])
+        """The tile level of the episode an env starts: docking episodes have their own, those
+        placed on a stairs tile (dock_stairs_prob) that tile's."""
+        lv = np.where(self.dock_enabled[ids], self.dock_level[ids], self.level[ids])
+        return np.where(self.on_dock_stairs[ids], self.dock_stairs_level[ids], lv)
 
     def _curriculum(self, ids):
         """Terrain levels at the end of an episode (legged_gym's rule, conditioned on D); the very

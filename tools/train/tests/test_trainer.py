@@ -395,7 +395,8 @@ def test_docking_episodes_placed_on_slope_flanks():
 def test_docking_episodes_on_stairs_start_at_the_d_0_level():
     """With dock_stairs_prob 1 a docking episode of a stairs column starts on the tile its D = 0
     episodes reached (not on its own docking level), on the steps it walks into; its end leaves
-    both levels alone. Docking episodes of other columns keep their own level."""
+    both levels alone. Docking episodes of other columns keep their own level. With
+    dock_stairs_max_level the tile's level is drawn from 1..max instead."""
     cols = ["stairs_up", "stairs_down", "slope"]
     cfg = EnvConfig(num_envs=48, num_models=1, terrain="curriculum", levels=6, columns=cols,
                     dock_episode_prob=1.0, dock_episode_prob_early=1.0, dock_stairs_prob=1.0,
@@ -420,6 +421,15 @@ def test_docking_episodes_on_stairs_start_at_the_d_0_level():
     y = env.state[:, 2]
     ring = [h.height_at(x + dx, y) for dx in (-2.0, -1.0, 1.0, 2.0)]
     assert (np.ptp(np.stack(ring), axis=0)[stairs] > 0.05).all()
+    # with dock_stairs_max_level, at a level drawn from 1..max whatever the D = 0 level
+    cfg.dock_stairs_max_level = 2
+    env = AliengoEnv(cfg, seed=3, nthread=1)
+    env.level[:] = 4
+    env.reset_idx(np.arange(48))
+    lv = ((env.state[:, 1] - h.x0 - T.BORDER) // T.TILE).astype(int)
+    stairs = env.stairs_col[env.col]
+    assert set(lv[stairs]) == {1, 2}, lv[stairs]
+    assert (env.level == 4).all()
 
 
 def test_episodes_without_docking_walk_on_slope_flanks_with_d_0():
