@@ -534,8 +534,8 @@ class AliengoEnv:
         far as its commands asked (after a fall, as if they had run on to the episode's end). A
         docking episode moves its own level, which stays at or below the env's D = 0 level, and
         moves up only if it also held the trunk level from 1 s after each request. Episodes placed
-        elsewhere (a slope flank, the flat row, a docking episode at the D = 0 level of the
-        stairs) and the partial first ones leave the levels alone."""
+        elsewhere (a slope flank, the flat row, a docking episode placed on a stairs tile) and the
+        partial first ones leave the levels alone."""
         if self.cfg.terrain in ("flat", "custom") or not hasattr(self, "_started"):
             self._started = True
             return
