@@ -414,8 +414,7 @@ class AliengoEnv:
             if c.dock_stairs_max_level is None:
                 self.dock_stairs_level[ids] = self.level[ids]
             else:
-                top = min(c.dock_stairs_max_level, self.terrain.levels - 1)
-                self.dock_stairs_level[ids] = self.rng.integers(1, top + 1, n)
+                self.dock_stairs_level[ids] = self._placement_levels(c.dock_stairs_max_level, n)
         cx, cy = self.terrain.tile_centre(self.episode_level(ids), self.col[ids])
         yaw = self.rng.uniform(-np.pi, np.pi, n) if self.spawn_yaw is None else self.spawn_yaw[ids]
         if self.spawn_xy is not None:
@@ -437,8 +436,7 @@ class AliengoEnv:
             sel = (self.rng.random(n) < p_flank) & ~self.on_dock_stairs[ids]
             k = int(sel.sum())
             if k:
-                top = min(c.dock_slope_max_level, self.terrain.levels - 1)
-                lv = self.rng.integers(1, top + 1, k)
+                lv = self._placement_levels(c.dock_slope_max_level, k)
                 col = self.rng.choice(slope_cols, k)
                 sx, sy = self.terrain.tile_centre(lv, col)
                 sx, sy = self._flank_point(sx, sy, k)
@@ -519,6 +517,11 @@ class AliengoEnv:
         off = np.array([-0.35, 0.0, 0.35])
         ox, oy = np.meshgrid(off, off)
         return self.hmap.height_at(np.asarray(x)[:, None] + ox.ravel(), np.asarray(y)[:, None] + oy.ravel()).max(1)
+
+    def _placement_levels(self, max_level, n):
+        """n tile levels drawn from 1..max_level (capped at the terrain's top) for episodes placed
+        whatever the curriculum reached."""
+        return self.rng.integers(1, min(max_level, self.terrain.levels - 1) + 1, n)
 
     def episode_level(self, ids):
         """The tile level of the episode an env starts: docking episodes have their own, those
@@ -838,14 +841,12 @@ class AliengoEnv:
         self.episode_log.setdefault("ep_len_s", []).append(float(np.mean(secs)))
         self.episode_log.setdefault("terrain_level", []).append(float(np.mean(self.level)))
         # |g_xy| (RMS from 1 s after each request) of the episodes that docked on a slope flank
-        sl = ids[self.on_flank[ids] & (self.dock_time[ids] > 1.0)]
-        if len(sl):
-            tilt = np.sqrt(self.dock_tilt[sl] / self.dock_time[sl])
-            self.episode_log.setdefault("dock_slope_gxy", []).extend(tilt.tolist())
-        st = ids[self.on_dock_stairs[ids] & (self.dock_time[ids] > 1.0)]
-        if len(st):
-            tilt = np.sqrt(self.dock_tilt[st] / self.dock_time[st])
-            self.episode_log.setdefault("dock_stairs_gxy", []).extend(tilt.tolist())
+        # or were placed on a stairs tile to dock
+        for name, placed in (("dock_slope_gxy", self.on_flank), ("dock_stairs_gxy", self.on_dock_stairs)):
+            sel = ids[placed[ids] & (self.dock_time[ids] > 1.0)]
+            if len(sel):
+                tilt = np.sqrt(self.dock_tilt[sel] / self.dock_time[sel])
+                self.episode_log.setdefault(name, []).extend(tilt.tolist())
 
     def pop_episode_log(self) -> dict:
         out = {k: float(np.mean(v)) for k, v in self.episode_log.items() if v}

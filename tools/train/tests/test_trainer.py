@@ -362,6 +362,11 @@ from conftest import REPO_ROOT as _ROOT  # noqa: E402
 REPO_ROOT_POLICY = _ROOT / "policies" / "himha_test.onnx"
 
 
+def _tile_level(hmap, x):
+    """The curriculum level (tile row) under world x."""
+    return ((x - hmap.x0 - T.BORDER) // T.TILE).astype(int)
+
+
 def test_docking_episodes_placed_on_slope_flanks():
     """With dock_slope_prob 1 every docking episode starts on the sloped flank of a slope tile,
     clear of the ground, and its end leaves the terrain curriculum's level alone."""
@@ -377,7 +382,7 @@ def test_docking_episodes_placed_on_slope_flanks():
                     h.height_at(x, y + 0.05) - h.height_at(x, y - 0.05)) / 0.1
     assert (grad > 0.1).all(), grad                     # on a flank, not on the platform
     col = ((y - h.y0 - T.BORDER) // T.TILE).astype(int)
-    lv = ((x - h.x0 - T.BORDER) // T.TILE).astype(int)
+    lv = _tile_level(h, x)
     assert set(np.array(cols)[col]) <= {"slope", "rough_slope"}
     assert ((lv >= 1) & (lv <= 3)).all()
     assert (env.state[:, 3] - env._ground_under(x, y) >= 0.399).all()
@@ -414,7 +419,7 @@ def test_docking_episodes_on_stairs_start_at_the_d_0_level():
     assert (env.level == 4).all() and (env.dock_level == 1).all()   # left alone at the end
     x = env.state[:, 1]
     h = env.hmap
-    lv = ((x - h.x0 - T.BORDER) // T.TILE).astype(int)
+    lv = _tile_level(h, x)
     assert (lv[stairs] == 4).all(), lv[stairs]       # the D = 0 level, not the flat row
     assert (lv[~stairs] == 0).all(), lv[~stairs]     # flat_prob 1 puts the others on the flat row
     # the stairs go on around the start: within 2 m of it the ground is stepped
@@ -426,7 +431,7 @@ def test_docking_episodes_on_stairs_start_at_the_d_0_level():
     env = AliengoEnv(cfg, seed=3, nthread=1)
     env.level[:] = 4
     env.reset_idx(np.arange(48))
-    lv = ((env.state[:, 1] - h.x0 - T.BORDER) // T.TILE).astype(int)
+    lv = _tile_level(h, env.state[:, 1])
     stairs = env.stairs_col[env.col]
     assert set(lv[stairs]) == {1, 2}, lv[stairs]
     assert (env.level == 4).all()
