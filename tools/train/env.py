@@ -172,6 +172,13 @@ class EnvConfig:
     # ... or, if set, at a level drawn from 1..dock_stairs_max_level (the D = 0 level of a stairs
     # column is an equilibrium of its promotions and demotions, below the steps it can climb)
     dock_stairs_max_level: int | None = None
+    # ... and in this share of them each request (D 0 -> 1), once its time has come, waits until
+    # the trunk pitches past riser_pitch (|g_x|: the front feet on a riser, as at `himha sim`'s
+    # stairs request) or for riser_wait_s at most: such an episode starts on the tile's 2 m centre
+    # platform, where a request timed by the clock alone may come before the steps
+    dock_riser_prob: float = 0.0
+    riser_pitch: float = 0.1            # |g_x|, 5.7 degrees
+    riser_wait_s: float = 3.0
     stand_prob: float = 0.1
     straight_prob: float = 0.4
     turn_prob: float = 0.1
@@ -282,6 +289,8 @@ class AliengoEnv:
         self.on_flat = np.zeros(E, bool)
         self.on_dock_stairs = np.zeros(E, bool)   # a docking episode placed on a stairs tile
         self.dock_stairs_level = np.zeros(E, dtype=np.int64)   # ... at this level
+        self.riser_request = np.zeros(E, bool)    # ... whose requests wait for a riser
+        self.riser_waited = np.zeros(E)           # s a due request has waited for it
         self.heading_mode = np.zeros(E, bool)
         self.stopped = np.zeros(E, bool)     # a heading-mode flank episode that has stopped
         self.heading = np.zeros(E)
@@ -364,12 +373,21 @@ class AliengoEnv:
         """k yaw-rate commands for turning in place: 0.2 rad/s up to the range's wz, either way."""
         return self.rng.uniform(0.2, max(wz, 0.21), k) * self.rng.choice([-1.0, 1.0], k)
 
-    def _update_docking(self):
+    def _update_docking(self, pitch):
+        """D's schedule and the commands' resampling; pitch is each robot's g_x now."""
         if self.external_commands:
             return
         c = self.cfg
         self.dock_timer -= self.dt
-        flip = np.nonzero(self.dock_enabled & (self.dock_timer <= 0))[0]
+        due = self.dock_enabled & (self.dock_timer <= 0)
+        wait = (due & self.riser_request & (self.docking < 0.5) & (np.abs(pitch) < c.riser_pitch)
+                & (self.riser_waited < c.riser_wait_s))
+        self.riser_waited = np.where(wait, self.riser_waited + self.dt, 0.0)
+        flip = np.nonzero(due & ~wait)[0]
+        # where a request on the steps finds the trunk: |g_x| as D turns on
+        req = flip[self.on_dock_stairs[flip] & (self.docking[flip] < 0.5)]
+        if len(req):
+            self.episode_log.setdefault("dock_stairs_req_pitch", []).extend(np.abs(pitch[req]).tolist())
         if len(flip):
             self.docking[flip] = 1.0 - self.docking[flip]
             on = self.docking[flip] > 0.5
@@ -415,6 +433,8 @@ class AliengoEnv:
                 self.dock_stairs_level[ids] = self.level[ids]
             else:
                 self.dock_stairs_level[ids] = self._placement_levels(c.dock_stairs_max_level, n)
+        self.riser_request[ids] = self.on_dock_stairs[ids] & (self.rng.random(n) < c.dock_riser_prob)
+        self.riser_waited[ids] = 0.0
         cx, cy = self.terrain.tile_centre(self.episode_level(ids), self.col[ids])
         yaw = self.rng.uniform(-np.pi, np.pi, n) if self.spawn_yaw is None else self.spawn_yaw[ids]
         if self.spawn_xy is not None:
@@ -638,7 +658,7 @@ class AliengoEnv:
         self.dock_time[settled] += self.dt
         self.dock_tilt[settled] += (q["grav"][settled, 0] ** 2 + q["grav"][settled, 1] ** 2) * self.dt
         self._track_distances(fell)
-        self._update_docking()
+        self._update_docking(q["grav"][:, 0])
         # the estimator's targets: the next step's clean observation and body velocity
         next_clean = q["clean_obs"]
         next_vel = q["vel_b"] * O.LIN_VEL_SCALE
@@ -647,7 +667,7 @@ class AliengoEnv:
                 "prev_xy": q["qpos"][:, :2].copy(), "prev_vel_b": q["vel_b"]}
         self._last_q = q  # this step's quantities, before any reset (for evaluation)
         if len(ids):
-            self._log_episodes(ids)
+            self._log_episodes(ids, fell[ids])
             self.reset_idx(ids)
         fresh_mask = np.zeros(E, bool)
         fresh_mask[ids] = True
@@ -833,7 +853,7 @@ class AliengoEnv:
             causes["speed_trip"] = self.speed_trips
         return causes
 
-    def _log_episodes(self, ids):
+    def _log_episodes(self, ids, fell):
         secs = np.maximum(self.ep_len[ids], 1) * self.dt
         for k, v in self.ep_sums.items():
             self.episode_log.setdefault(k, []).append(float(np.mean(v[ids] / secs)))
@@ -847,6 +867,12 @@ class AliengoEnv:
             if len(sel):
                 tilt = np.sqrt(self.dock_tilt[sel] / self.dock_time[sel])
                 self.episode_log.setdefault(name, []).extend(tilt.tolist())
+        # how the docking episodes on the steps end: a fall, and a fall within 1 s of a request
+        st = self.on_dock_stairs[ids]
+        if st.any():
+            first = fell[st] & (self.docking[ids[st]] > 0.5) & (self.since_dock_on[ids[st]] <= 1.0)
+            self.episode_log.setdefault("dock_stairs_fell", []).extend(fell[st].astype(float).tolist())
+            self.episode_log.setdefault("dock_stairs_fell_1s", []).extend(first.astype(float).tolist())
 
     def pop_episode_log(self) -> dict:
         out = {k: float(np.mean(v)) for k, v in self.episode_log.items() if v}

@@ -310,7 +310,7 @@ class Runner:
 # Options that set one field of the environment's configuration (EnvConfig) or of its reward
 # weights (EnvConfig.rewards); an option left out (None) keeps the dataclass's default.
 ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max_level", "dock_start_prob",
-               "dock_stairs_prob", "dock_stairs_max_level",
+               "dock_stairs_prob", "dock_stairs_max_level", "dock_riser_prob",
                "slope_walk_prob", "stand_prob", "turn_prob", "flat_prob", "terrain_cmd_prob", "flank_cmd_prob",
                "flank_stop_prob",
                "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns",
@@ -368,6 +368,8 @@ def parser() -> argparse.ArgumentParser:
                     help="share of a stairs column's docking episodes started at the level its D = 0 episodes reached")
     ap.add_argument("--dock-stairs-max-level", type=int, default=None,
                     help="... on a stairs tile of a level drawn from 1..this instead (level 1: --stairs-m's lowest step)")
+    ap.add_argument("--dock-riser-prob", type=float, default=None,
+                    help="share of those whose requests wait (up to 3 s) for the trunk to pitch at a riser")
     ap.add_argument("--slope-walk-prob", type=float, default=None,
                     help="share of episodes without docking requests placed on a slope flank (D = 0 throughout)")
     ap.add_argument("--dock-episode-prob", type=float, default=None,

@@ -437,6 +437,41 @@ def test_docking_episodes_on_stairs_start_at_the_d_0_level():
     assert (env.level == 4).all()
 
 
+def test_requests_on_the_steps_wait_for_a_riser():
+    """With dock_riser_prob 1 a docking episode on a stairs tile keeps D = 0 past its request's
+    time while the trunk is level, turns D on as soon as the trunk pitches past riser_pitch
+    (either way), and after riser_wait_s regardless; docking episodes elsewhere are not held.
+    Where the requests found the trunk and how the episodes on the steps ended are logged."""
+    cols = ["stairs_up", "slope"]
+    cfg = EnvConfig(num_envs=16, num_models=1, terrain="curriculum", levels=4, columns=cols,
+                    dock_episode_prob=1.0, dock_episode_prob_early=1.0, dock_start_prob=0.0,
+                    dock_stairs_prob=1.0, dock_stairs_max_level=3, dock_riser_prob=1.0, randomise=False)
+    env = AliengoEnv(cfg, seed=2, nthread=1)
+    stairs = env.stairs_col[env.col]
+    assert stairs.any() and (~stairs).any()
+    assert (env.riser_request == stairs).all() and (env.docking == 0).all()
+    env.dock_timer[:] = 0.0
+    level = np.zeros(16)
+    env._update_docking(level)
+    assert (env.docking[stairs] == 0).all() and (env.docking[~stairs] == 1).all()
+    pitched = np.where(np.arange(16) % 2 == 0, 0.15, -0.15)
+    held = stairs.copy()
+    held[:8] = False             # the first eight pitch now, the others stay level
+    env._update_docking(np.where(held, 0.0, pitched))
+    assert (env.docking[stairs & ~held] == 1).all() and (env.docking[held] == 0).all()
+    assert env.pop_episode_log()["dock_stairs_req_pitch"] == pytest.approx(0.15)
+    for _ in range(int(cfg.riser_wait_s / env.dt) + 2):
+        env._update_docking(level)
+    assert (env.docking[held] == 1).all()
+    # a step's episode log says how the episodes on the steps ended
+    env.reset_idx(np.arange(16))
+    env.step(np.zeros((16, 12)))
+    env._log_episodes(np.arange(16), np.arange(16) < 4)
+    log = env.pop_episode_log()
+    assert log["dock_stairs_fell"] == pytest.approx(np.mean((np.arange(16) < 4)[stairs]))
+    assert log["dock_stairs_fell_1s"] == 0.0      # D = 0 on each at that moment
+
+
 def test_episodes_without_docking_walk_on_slope_flanks_with_d_0():
     """slope_walk_prob places the episodes that have no docking request on the slope flanks, and
     they keep D = 0 there; dock_slope_prob alone leaves them on their curriculum tiles."""
