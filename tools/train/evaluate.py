@@ -7,6 +7,7 @@
     python3 -m tools.train.evaluate table1 CKPT --out DIR [--runs 32]   # the Table I tracks
     python3 -m tools.train.evaluate terrain CKPT --out DIR [--levels 1 3 5 7 9]  # the curriculum's rule
     python3 -m tools.train.evaluate stairs CKPT --out DIR [--step-cm 12]   # `himha sim`'s stairs walk
+    python3 -m tools.train.evaluate docksteps CKPT --out DIR   # the run's docking episodes on the steps
     python3 -m tools.train.evaluate all    CKPT --out DIR
 
 Each writes <name>.json (and .npz traces) in DIR. The evaluation model is the nominal one (no
@@ -19,6 +20,7 @@ walk (probes before `himha6` ran without it).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -29,7 +31,7 @@ import torch
 
 from . import obs as O
 from . import terrain as T
-from .env import AliengoEnv, EnvConfig
+from .env import AliengoEnv, EnvConfig, RewardWeights
 from .nets import HIMActorCritic
 
 PAPER_TABLE1 = {  # the paper's Table I (HIM-HA and baselines), from the training spec
@@ -495,9 +497,88 @@ def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type
     return res
 
 
+JOINTS = [f"{leg}_{j}" for leg in ("FR", "FL", "RR", "RL") for j in ("hip", "thigh", "calf")]
+
+
+def run_env_config(run_cfg: dict, **over) -> EnvConfig:
+    """The run's environment (a config.json "env") with over's fields set; fields this trainer
+    no longer has are left out."""
+    names = {f.name for f in dataclasses.fields(EnvConfig)}
+    rw_names = {f.name for f in dataclasses.fields(RewardWeights)}
+    env = {k: tuple(v) if isinstance(v, list) and k != "columns" else v
+           for k, v in run_cfg.items() if k in names and k != "rewards"}
+    rewards = RewardWeights(**{k: v for k, v in run_cfg.get("rewards", {}).items() if k in rw_names})
+    return EnvConfig(**{**env, **over}, rewards=rewards)
+
+
+def eval_dock_steps(net, out: Path, run_cfg: dict, n=120, secs=20.0, nthread=1, source=None, seed=0):
+    """The docking episodes on the steps as the run places them (--dock-stairs-prob and its
+    --dock-stairs-max-level, --dock-riser-prob): the run's own environment (randomised models,
+    noise, pushes, its supervisor), its stairs columns only, every episode a docking one on a
+    stairs tile. Each robot's first episode, per column and level: how many fell before its
+    first request, within 1 s of it, later, and how many were up at the end; |g_x| at the first
+    request; which joints tripped."""
+    kinds = [k for k in dict.fromkeys(run_cfg.get("columns") or T.TYPES_10) if k in ("stairs_up", "stairs_down")]
+    if not kinds:
+        raise ValueError("the run's curriculum has no stairs columns")
+    top = run_cfg.get("dock_stairs_max_level") or 5
+    cfg = run_env_config(run_cfg, num_envs=n, num_models=min(4, int(run_cfg.get("num_models", 4))), columns=kinds,
+                         terrain="curriculum", dock_episode_prob=1.0, dock_episode_prob_early=1.0,
+                         dock_stairs_prob=1.0, dock_stairs_max_level=top, episode_s=secs)
+    env = AliengoEnv(cfg, seed=seed, nthread=nthread)
+    env.cmd_progress, env.terrain_unlocked, env.max_level = 1.0, True, cfg.levels - 1
+    env.reset_idx(np.arange(n))
+    env.whole[:] = True
+    col, level = env.col.copy(), env.dock_stairs_level.copy()
+    req_t = np.where(env.docking > 0.5, 0.0, np.nan)
+    pitch = np.where(env.docking > 0.5, np.abs(env._quantities()["grav"][:, 0]), np.nan)
+    end_t, fell = np.full(n, np.nan), np.zeros(n, bool)
+    tripped = {}
+    hist, _ = env.observations()
+    before = env.docking.copy()
+    for k in range(int(secs / env.dt) + 1):
+        with torch.no_grad():
+            a = net.act_mean(torch.as_tensor(hist, dtype=torch.float32)).numpy()
+        hist, _, _, done, info = env.step(a)
+        t = (k + 1) * env.dt
+        first = np.isnan(end_t)
+        new = first & ~done & (env.docking > 0.5) & (before < 0.5) & np.isnan(req_t)
+        req_t[new] = t
+        pitch[new] = np.abs(env._last_q["grav"][new, 0])
+        for i in np.nonzero(first & done)[0]:
+            end_t[i], fell[i] = t, not info["timeout"][i]
+            for j in np.nonzero(env._last_q["dq_over"][i].any(0))[0] if fell[i] else ():
+                tripped[JOINTS[j]] = tripped.get(JOINTS[j], 0) + 1
+        before = env.docking.copy()
+        if not np.isnan(end_t).any():
+            break
+    no_req = np.isnan(req_t)
+    early = fell & (no_req | (end_t < np.nan_to_num(req_t, nan=np.inf)))
+    in_1s = fell & ~early & (end_t <= req_t + 1.0)
+    res = {"run_config": source, "robots": n, "secs": secs, "levels": f"1..{top}", "columns": {},
+           "tripped_joints": tripped, "trip_joint_speed": cfg.trip_joint_speed,
+           "dock_riser_prob": cfg.dock_riser_prob}
+    for ci, kind in enumerate(kinds):
+        rows = {}
+        for lv in range(1, top + 1):
+            m = (col == ci) & (level == lv)
+            if not m.any():
+                continue
+            p = pitch[m & ~no_req]
+            rows[str(lv)] = {"episodes": int(m.sum()), "fell_before_request": int((early & m).sum()),
+                             "fell_within_1s": int((in_1s & m).sum()),
+                             "fell_later": int((fell & m & ~early & ~in_1s).sum()), "up": int((m & ~fell).sum()),
+                             "mean_abs_gx_at_request": float(p.mean()) if len(p) else None}
+        res["columns"][kind] = rows
+    print("docksteps", json.dumps(res), flush=True)
+    (out / "docksteps.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["walk", "slope", "stand", "fig5", "table1", "terrain", "stairs", "all"])
+    ap.add_argument("what", choices=["walk", "slope", "stand", "fig5", "table1", "terrain", "stairs", "docksteps",
+                                     "all"])
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--runs", type=int, default=32, help="Table I runs per track")
@@ -538,19 +619,29 @@ def main(argv=None) -> int:
     if args.what in ("table1", "all"):
         eval_table1(net, args.out, args.runs)
     if args.what in ("terrain", "all"):
-        cfg_path = args.run_config or args.checkpoint.parent / "config.json"
-        if cfg_path.exists():
-            run_cfg, source = json.loads(cfg_path.read_text())["env"], str(cfg_path)
-        else:
-            # a checkpoint copied out of its run: its levels would mean other steps and slopes
-            print(f"evaluate terrain: no {cfg_path}: the default curriculum's columns and scales, not the "
-                  "run's (give --run-config)", file=sys.stderr)
-            run_cfg, source = {}, None
-        if args.stair_risers:
-            run_cfg["stair_risers"] = True
+        run_cfg, source = _run_config(args, "terrain")
         eval_terrain(net, args.out, run_cfg, args.levels, args.per_type, args.threads, source=source,
                      tread_m=args.stair_tread_m)
+    if args.what in ("docksteps", "all"):
+        run_cfg, source = _run_config(args, "docksteps")
+        eval_dock_steps(net, args.out, run_cfg, nthread=args.threads, source=source)
     return 0
+
+
+def _run_config(args, what):
+    """The run's environment (config.json beside the checkpoint, or --run-config) and where it
+    came from."""
+    cfg_path = args.run_config or args.checkpoint.parent / "config.json"
+    if cfg_path.exists():
+        run_cfg, source = json.loads(cfg_path.read_text())["env"], str(cfg_path)
+    else:
+        # a checkpoint copied out of its run: its levels would mean other steps and slopes
+        print(f"evaluate {what}: no {cfg_path}: the default curriculum's columns and scales, not the "
+              "run's (give --run-config)", file=sys.stderr)
+        run_cfg, source = {}, None
+    if args.stair_risers:
+        run_cfg["stair_risers"] = True
+    return run_cfg, source
 
 
 if __name__ == "__main__":

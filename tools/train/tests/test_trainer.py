@@ -1153,6 +1153,31 @@ def test_terrain_probe_judges_whole_episodes_per_type(tmp_path):
     assert saved["per_type"] == 2 and saved["run_config"] is None and saved["stair_tread_m"] == T.STEP_WIDTH
 
 
+def test_dock_steps_probe_places_docking_episodes_as_the_run_does(tmp_path):
+    """evaluate docksteps: the run's docking episodes on its stairs columns' tiles, levels
+    1..its --dock-stairs-max-level; every robot's first episode is counted once, in one of four
+    outcomes; a run without stairs is refused."""
+    from tools.train import evaluate as V
+    runner = Runner(_small_env(), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    net = V.load_policy(runner.save(tmp_path / "model_0.pt"))
+    run_cfg = {"columns": ["rough", "stairs_up", "stairs_down"], "levels": 4, "stairs_m": [0.05, 0.2],
+               "dock_stairs_max_level": 2, "trip_joint_speed": True, "no_longer_a_field": 1,
+               "rewards": {"ha_alpha1": 500.0}}
+    res = V.eval_dock_steps(net, tmp_path, run_cfg, n=12, secs=1.0)
+    assert set(res["columns"]) == {"stairs_up", "stairs_down"} and res["trip_joint_speed"] is True
+    total = 0
+    for rows in res["columns"].values():
+        assert set(rows) <= {"1", "2"}
+        for r in rows.values():
+            outcomes = r["fell_before_request"] + r["fell_within_1s"] + r["fell_later"] + r["up"]
+            assert outcomes == r["episodes"]
+            total += r["episodes"]
+    assert total == 12
+    assert json.loads((tmp_path / "docksteps.json").read_text())["robots"] == 12
+    with pytest.raises(ValueError, match="no stairs"):
+        V.eval_dock_steps(net, tmp_path, {"columns": ["rough"]}, n=2, secs=0.1)
+
+
 def test_terrain_probe_says_which_run_config_its_levels_come_from(tmp_path, monkeypatch, capsys):
     """A checkpoint copied out of its run has no config.json beside it: the probe says it falls
     back to the default curriculum (its levels mean other steps and slopes) and records that."""
