@@ -516,8 +516,8 @@ def eval_dock_steps(net, out: Path, run_cfg: dict, n=120, secs=20.0, nthread=1, 
     --dock-stairs-max-level, --dock-riser-prob): the run's own environment (randomised models,
     noise, pushes, its supervisor), its stairs columns only, every episode a docking one on a
     stairs tile. Each robot's first episode, per column and level: how many fell before its
-    first request, within 1 s of it, later, and how many were up at the end; |g_x| at the first
-    request; which joints tripped."""
+    first request, within 1 s of it, later (with D = 1, or with D = 0 once the request had
+    ended), and how many were up at the end; |g_x| at the first request; which joints tripped."""
     kinds = [k for k in dict.fromkeys(run_cfg.get("columns") or T.TYPES_10) if k in ("stairs_up", "stairs_down")]
     if not kinds:
         raise ValueError("the run's curriculum has no stairs columns")
@@ -532,7 +532,7 @@ def eval_dock_steps(net, out: Path, run_cfg: dict, n=120, secs=20.0, nthread=1, 
     col, level = env.col.copy(), env.dock_stairs_level.copy()
     req_t = np.where(env.docking > 0.5, 0.0, np.nan)
     pitch = np.where(env.docking > 0.5, np.abs(env._quantities()["grav"][:, 0]), np.nan)
-    end_t, fell = np.full(n, np.nan), np.zeros(n, bool)
+    end_t, fell, d_end = np.full(n, np.nan), np.zeros(n, bool), np.zeros(n)
     tripped = {}
     hist, _ = env.observations()
     before = env.docking.copy()
@@ -546,7 +546,7 @@ def eval_dock_steps(net, out: Path, run_cfg: dict, n=120, secs=20.0, nthread=1, 
         req_t[new] = t
         pitch[new] = np.abs(env._last_q["grav"][new, 0])
         for i in np.nonzero(first & done)[0]:
-            end_t[i], fell[i] = t, not info["timeout"][i]
+            end_t[i], fell[i], d_end[i] = t, not info["timeout"][i], before[i]
             for j in np.nonzero(env._last_q["dq_over"][i].any(0))[0] if fell[i] else ():
                 tripped[JOINTS[j]] = tripped.get(JOINTS[j], 0) + 1
         before = env.docking.copy()
@@ -567,7 +567,9 @@ def eval_dock_steps(net, out: Path, run_cfg: dict, n=120, secs=20.0, nthread=1, 
             p = pitch[m & ~no_req]
             rows[str(lv)] = {"episodes": int(m.sum()), "fell_before_request": int((early & m).sum()),
                              "fell_within_1s": int((in_1s & m).sum()),
-                             "fell_later": int((fell & m & ~early & ~in_1s).sum()), "up": int((m & ~fell).sum()),
+                             "fell_later_d1": int((fell & m & ~early & ~in_1s & (d_end > 0.5)).sum()),
+                             "fell_later_d0": int((fell & m & ~early & ~in_1s & (d_end < 0.5)).sum()),
+                             "up": int((m & ~fell).sum()),
                              "mean_abs_gx_at_request": float(p.mean()) if len(p) else None}
         res["columns"][kind] = rows
     print("docksteps", json.dumps(res), flush=True)

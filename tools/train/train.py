@@ -316,7 +316,8 @@ ENV_OPTIONS = ("levels", "dock_slope_prob", "dock_episode_prob", "dock_slope_max
                "dock_level_tilt", "swing_height_m", "trip_joint_speed", "stair_risers", "stairs_m", "slope_deg", "rough_m", "columns",
                "stair_tread_m", "stand_cmd_s", "turn_after_stand_prob")
 REWARD_OPTIONS = ("ha_alpha1", "ha_alpha0", "ha_ramp_s", "follow_terrain", "follow_delta", "stand_vel", "stand_air",
-                  "dock_track", "turn_track", "side_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits")
+                  "dock_track", "turn_track", "side_track", "feet_swing_height", "feet_swing_apex", "dof_vel_limits",
+                  "termination")
 
 
 PAIR_OPTIONS = ("stairs_m", "slope_deg", "rough_m", "stair_tread_m", "stand_cmd_s")
@@ -407,6 +408,9 @@ def parser() -> argparse.ArgumentParser:
                     help="the swinging foot's target height above the terrain under it (m)")
     ap.add_argument("--dof-vel-limits", type=float, default=None,
                     help="weight of the penalty on joint speed beyond 0.9 x the deployment's limit (negative)")
+    ap.add_argument("--termination", type=float, default=None,
+                    help="reward once on a fall (negative): below the critic's values wherever the robot is, "
+                         "or falling pays")
     ap.add_argument("--trip-joint-speed", action="store_true", default=None,
                     help="a joint beyond the deployment's speed limit for 10 ms ends the episode as a fall")
     ap.add_argument("--stair-risers", action="store_true", default=None,

@@ -1155,7 +1155,7 @@ def test_terrain_probe_judges_whole_episodes_per_type(tmp_path):
 
 def test_dock_steps_probe_places_docking_episodes_as_the_run_does(tmp_path):
     """evaluate docksteps: the run's docking episodes on its stairs columns' tiles, levels
-    1..its --dock-stairs-max-level; every robot's first episode is counted once, in one of four
+    1..its --dock-stairs-max-level; every robot's first episode is counted once, in one of five
     outcomes; a run without stairs is refused."""
     from tools.train import evaluate as V
     runner = Runner(_small_env(), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
@@ -1169,7 +1169,8 @@ def test_dock_steps_probe_places_docking_episodes_as_the_run_does(tmp_path):
     for rows in res["columns"].values():
         assert set(rows) <= {"1", "2"}
         for r in rows.values():
-            outcomes = r["fell_before_request"] + r["fell_within_1s"] + r["fell_later"] + r["up"]
+            outcomes = sum(r[k] for k in ("fell_before_request", "fell_within_1s", "fell_later_d1",
+                                          "fell_later_d0", "up"))
             assert outcomes == r["episodes"]
             total += r["episodes"]
     assert total == 12
