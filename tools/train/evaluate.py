@@ -517,7 +517,9 @@ def eval_dock_steps(net, out: Path, run_cfg: dict, n=120, secs=20.0, nthread=1, 
     noise, pushes, its supervisor), its stairs columns only, every episode a docking one on a
     stairs tile. Each robot's first episode, per column and level: how many fell before its
     first request, within 1 s of it, later (with D = 1, or with D = 0 once the request had
-    ended), and how many were up at the end; |g_x| at the first request; which joints tripped."""
+    ended), and how many were up at the end; |g_x| at the first request; which joints tripped;
+    with D = 0 and D = 1, the reward per second and the critic's value, and how often that value
+    is below the reward of a fall (where falling pays)."""
     kinds = [k for k in dict.fromkeys(run_cfg.get("columns") or T.TYPES_10) if k in ("stairs_up", "stairs_down")]
     if not kinds:
         raise ValueError("the run's curriculum has no stairs columns")
@@ -534,14 +536,20 @@ def eval_dock_steps(net, out: Path, run_cfg: dict, n=120, secs=20.0, nthread=1, 
     pitch = np.where(env.docking > 0.5, np.abs(env._quantities()["grav"][:, 0]), np.nan)
     end_t, fell, d_end = np.full(n, np.nan), np.zeros(n, bool), np.zeros(n)
     tripped = {}
-    hist, _ = env.observations()
+    hist, crit = env.observations()
     before = env.docking.copy()
+    values, rates = {0: [], 1: []}, {0: [], 1: []}   # the critic's value, the reward per second, by D
     for k in range(int(secs / env.dt) + 1):
         with torch.no_grad():
             a = net.act_mean(torch.as_tensor(hist, dtype=torch.float32)).numpy()
-        hist, _, _, done, info = env.step(a)
+            v = net.value(torch.as_tensor(crit, dtype=torch.float32)).numpy()
+        hist, crit, rew, done, info = env.step(a)
         t = (k + 1) * env.dt
         first = np.isnan(end_t)
+        for dd in (0, 1):
+            m = first & ((before > 0.5) == bool(dd))
+            values[dd].extend(v[m].tolist())
+            rates[dd].extend((rew[m] / env.dt).tolist())
         new = first & ~done & (env.docking > 0.5) & (before < 0.5) & np.isnan(req_t)
         req_t[new] = t
         pitch[new] = np.abs(env._last_q["grav"][new, 0])
@@ -557,7 +565,14 @@ def eval_dock_steps(net, out: Path, run_cfg: dict, n=120, secs=20.0, nthread=1, 
     in_1s = fell & ~early & (end_t <= req_t + 1.0)
     res = {"run_config": source, "robots": n, "secs": secs, "levels": f"1..{top}", "columns": {},
            "tripped_joints": tripped, "trip_joint_speed": cfg.trip_joint_speed,
-           "dock_riser_prob": cfg.dock_riser_prob}
+           "dock_riser_prob": cfg.dock_riser_prob, "termination": cfg.rewards.termination}
+    # where the critic's value is below the fall's reward, a fall is the better outcome
+    for dd in (0, 1):
+        v, r = np.array(values[dd]), np.array(rates[dd])
+        seen = len(v) > 0
+        res[f"D{dd}"] = {"steps": len(v), "mean_reward_per_s": float(r.mean()) if seen else None,
+                         "mean_value": float(v.mean()) if seen else None,
+                         "share_value_below_termination": float((v < cfg.rewards.termination).mean()) if seen else None}
     for ci, kind in enumerate(kinds):
         rows = {}
         for lv in range(1, top + 1):

@@ -1175,6 +1175,11 @@ def test_dock_steps_probe_places_docking_episodes_as_the_run_does(tmp_path):
             total += r["episodes"]
     assert total == 12
     assert json.loads((tmp_path / "docksteps.json").read_text())["robots"] == 12
+    assert res["termination"] == -3.0                 # the run's weight (its default here)
+    assert res["D0"]["steps"] + res["D1"]["steps"] > 0
+    for dd in ("D0", "D1"):
+        if res[dd]["steps"]:
+            assert 0.0 <= res[dd]["share_value_below_termination"] <= 1.0
     with pytest.raises(ValueError, match="no stairs"):
         V.eval_dock_steps(net, tmp_path, {"columns": ["rough"]}, n=2, secs=0.1)
 
