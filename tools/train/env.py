@@ -85,8 +85,9 @@ class RewardWeights:
     # asked for within 1 s): a robot need not walk level with D = 0 against a request that may come
     ha_ramp_s: float = 0.0
     # once, on a fall (not on a time-out). Dying early must not pay: the weights above sum to a
-    # negative rate in hard places (himha7 16450 on the steps with D = 1: -4.9 per second, the
-    # critic's value under -3 in 63 % of those states), where -3 made a fall the better outcome
+    # negative rate in hard places (himha7 16450 on the steps with D = 1, `evaluate docksteps`:
+    # -4.9 per second, the critic's value under -3 in 55 % of those steps), where -3 made a fall
+    # the better outcome
     termination: float = -3.0
 
 
