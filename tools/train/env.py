@@ -294,7 +294,6 @@ class AliengoEnv:
         self.on_dock_stairs = np.zeros(E, bool)   # a docking episode placed on a stairs tile
         self.dock_stairs_level = np.zeros(E, dtype=np.int64)   # ... at this level
         self.riser_request = np.zeros(E, bool)    # ... whose requests wait for a riser
-        self.riser_waited = np.zeros(E)           # s a due request has waited for it
         self.heading_mode = np.zeros(E, bool)
         self.stopped = np.zeros(E, bool)     # a heading-mode flank episode that has stopped
         self.heading = np.zeros(E)
@@ -384,9 +383,9 @@ class AliengoEnv:
         c = self.cfg
         self.dock_timer -= self.dt
         due = self.dock_enabled & (self.dock_timer <= 0)
+        # a held request's timer runs on below zero: -dock_timer is how long it has waited
         wait = (due & self.riser_request & (self.docking < 0.5) & (np.abs(pitch) < c.riser_pitch)
-                & (self.riser_waited < c.riser_wait_s))
-        self.riser_waited = np.where(wait, self.riser_waited + self.dt, 0.0)
+                & (-self.dock_timer < c.riser_wait_s))
         flip = np.nonzero(due & ~wait)[0]
         # where a request on the steps finds the trunk: |g_x| as D turns on
         req = flip[self.on_dock_stairs[flip] & (self.docking[flip] < 0.5)]
@@ -438,7 +437,6 @@ class AliengoEnv:
             else:
                 self.dock_stairs_level[ids] = self._placement_levels(c.dock_stairs_max_level, n)
         self.riser_request[ids] = self.on_dock_stairs[ids] & (self.rng.random(n) < c.dock_riser_prob)
-        self.riser_waited[ids] = 0.0
         cx, cy = self.terrain.tile_centre(self.episode_level(ids), self.col[ids])
         yaw = self.rng.uniform(-np.pi, np.pi, n) if self.spawn_yaw is None else self.spawn_yaw[ids]
         if self.spawn_xy is not None:
