@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import model as M
 from . import obs as O
 from . import terrain as T
 from .env import AliengoEnv, EnvConfig, RewardWeights
@@ -497,9 +498,6 @@ def eval_terrain(net, out: Path, run_cfg: dict, levels=(1, 3, 5, 7, 9), per_type
     return res
 
 
-JOINTS = [f"{leg}_{j}" for leg in ("FR", "FL", "RR", "RL") for j in ("hip", "thigh", "calf")]
-
-
 def run_env_config(run_cfg: dict, **over) -> EnvConfig:
     """The run's environment (a config.json "env") with over's fields set; fields this trainer
     no longer has are left out."""
@@ -556,7 +554,7 @@ def eval_dock_steps(net, out: Path, run_cfg: dict, n=120, secs=20.0, nthread=1, 
         for i in np.nonzero(first & done)[0]:
             end_t[i], fell[i], d_end[i] = t, not info["timeout"][i], before[i]
             for j in np.nonzero(env._last_q["dq_over"][i].any(0))[0] if fell[i] else ():
-                tripped[JOINTS[j]] = tripped.get(JOINTS[j], 0) + 1
+                tripped[M.SDK_JOINTS[j]] = tripped.get(M.SDK_JOINTS[j], 0) + 1
         before = env.docking.copy()
         if not np.isnan(end_t).any():
             break

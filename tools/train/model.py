@@ -25,6 +25,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 MODEL_PATH = REPO_ROOT / "assets" / "aliengo" / "aliengo.xml"
 
 SDK_LEGS = ["FR", "FL", "RR", "RL"]
+SDK_JOINTS = [f"{leg}_{j}" for leg in SDK_LEGS for j in ("hip", "thigh", "calf")]   # SDK order
 # policy[i] = sdk[SDK_TO_POLICY[i]]; the permutation is its own inverse
 SDK_TO_POLICY = np.array([3, 4, 5, 0, 1, 2, 9, 10, 11, 6, 7, 8])
 POLICY_TO_SDK = SDK_TO_POLICY
