@@ -1163,8 +1163,13 @@ fn only_the_paired_uav_may_request_docking_over_mutual_tls() {
         assert!(Instant::now() < t, "no IMU for the paired UAV");
         std::thread::sleep(Duration::from_millis(10));
     }
-    // The monitor has been connected for seconds, so its IMU is no wait; if it has none, the
-    // link's access control says why (its decisions on the monitor's session).
+    // The monitor has been connected for seconds, so its IMU needs no more than a short wait
+    // (under the whole suite's load it has come late); if it has none, the link's access
+    // control says why (its decisions on the monitor's session).
+    let t = Instant::now() + Duration::from_secs(2);
+    while monitor.imu.count() == 0 && Instant::now() < t {
+        std::thread::sleep(Duration::from_millis(10));
+    }
     if monitor.imu.count() == 0 {
         let monitor_zid = monitor.session.zid().to_string();
         panic!(
