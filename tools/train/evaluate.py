@@ -617,6 +617,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     net = load_policy(args.checkpoint)
+    if args.what in ("terrain", "docksteps", "all"):  # read once: `all` warns once when it is missing
+        run_cfg, source = _run_config(args, args.what)
     if args.what in ("walk", "all"):
         eval_walk(net, args.out)
     if args.what in ("slope", "all"):
@@ -634,11 +636,9 @@ def main(argv=None) -> int:
     if args.what in ("table1", "all"):
         eval_table1(net, args.out, args.runs)
     if args.what in ("terrain", "all"):
-        run_cfg, source = _run_config(args, "terrain")
         eval_terrain(net, args.out, run_cfg, args.levels, args.per_type, args.threads, source=source,
                      tread_m=args.stair_tread_m)
     if args.what in ("docksteps", "all"):
-        run_cfg, source = _run_config(args, "docksteps")
         eval_dock_steps(net, args.out, run_cfg, nthread=args.threads, source=source)
     return 0
 

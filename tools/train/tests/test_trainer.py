@@ -1202,6 +1202,21 @@ def test_terrain_probe_says_which_run_config_its_levels_come_from(tmp_path, monk
     assert capsys.readouterr().err == ""
 
 
+def test_evaluate_all_reads_the_run_config_once(tmp_path, monkeypatch, capsys):
+    """`evaluate all` on a checkpoint without its run's config.json: the terrain and docksteps
+    probes share one reading of it, and the fallback is reported once, not once per probe."""
+    from tools.train import evaluate as V
+    runner = Runner(_small_env(), PPOConfig(steps_per_env=4, save_every=0), tmp_path)
+    ck = runner.save(tmp_path / "model_0.pt")
+    for name in ("eval_walk", "eval_slope", "eval_slope_stand", "eval_fig5", "eval_stairs", "eval_table1"):
+        monkeypatch.setattr(V, name, lambda *a, **kw: None)
+    seen = []
+    monkeypatch.setattr(V, "eval_terrain", lambda net, out, run_cfg, *a, **kw: seen.append(("terrain", kw["source"])))
+    monkeypatch.setattr(V, "eval_dock_steps", lambda net, out, run_cfg, **kw: seen.append(("docksteps", kw["source"])))
+    V.main(["all", str(ck), "--out", str(tmp_path / "a")])
+    assert seen == [("terrain", None), ("docksteps", None)]
+    assert capsys.readouterr().err.count("default curriculum") == 1
+
 def test_speed_trips_end_evaluation_runs_as_the_supervisor_would(tmp_path, monkeypatch):
     """--speed-trips: the evaluation envs end a run whose joint stays beyond its speed limit, and
     the result says that it was judged so."""
