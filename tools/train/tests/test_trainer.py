@@ -1217,6 +1217,7 @@ def test_evaluate_all_reads_the_run_config_once(tmp_path, monkeypatch, capsys):
     assert seen == [("terrain", None), ("docksteps", None)]
     assert capsys.readouterr().err.count("default curriculum") == 1
 
+
 def test_speed_trips_end_evaluation_runs_as_the_supervisor_would(tmp_path, monkeypatch):
     """--speed-trips: the evaluation envs end a run whose joint stays beyond its speed limit, and
     the result says that it was judged so."""
