@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from . import terrain as T  # noqa: E402
-from .evaluate import STAIRS_HEADING_GAIN, Rollout, _hold_heading, _set, eval_env, load_policy  # noqa: E402
+from .evaluate import STAIRS_HEADING_GAIN, STAIRS_WZ_MAX, Rollout, _hold_heading, _set, eval_env, load_policy  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
 
     def sched(t, e):
         # a long flight drifts off its lane without a heading hold (`evaluate stairs` holds one)
-        wz = _hold_heading(e, np.zeros(1), STAIRS_HEADING_GAIN, 0.5) if sim_flight else args.wz
+        wz = _hold_heading(e, np.zeros(1), STAIRS_HEADING_GAIN, STAIRS_WZ_MAX[0]) if sim_flight else args.wz
         _set(e, args.vx, 0.0, wz, args.dock)
 
     steps = int(args.secs / 0.02)
