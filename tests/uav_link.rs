@@ -330,6 +330,15 @@ impl Inbox {
         self.0.lock().unwrap().len()
     }
 
+    /// Whether anything has arrived within `timeout` (polled; the caller says why not).
+    fn any_within(&self, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
+        while self.count() == 0 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        self.count() > 0
+    }
+
     fn count_between(&self, a: Instant, b: Instant) -> usize {
         self.0
             .lock()
@@ -1158,19 +1167,14 @@ fn only_the_paired_uav_may_request_docking_over_mutual_tls() {
     obs.wait("Docking for the paired UAV", Duration::from_secs(5), |s| {
         s.mode == Mode::Docking as u8 && policy_d(s) == 1.0
     });
-    let t = Instant::now() + Duration::from_secs(2);
-    while uav.imu.count() == 0 {
-        assert!(Instant::now() < t, "no IMU for the paired UAV");
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    assert!(
+        uav.imu.any_within(Duration::from_secs(2)),
+        "no IMU for the paired UAV"
+    );
     // The monitor has been connected for seconds, so its IMU needs no more than a short wait
     // (under the whole suite's load it has come late); if it has none, the link's access
     // control says why (its decisions on the monitor's session).
-    let t = Instant::now() + Duration::from_secs(2);
-    while monitor.imu.count() == 0 && Instant::now() < t {
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    if monitor.imu.count() == 0 {
+    if !monitor.imu.any_within(Duration::from_secs(2)) {
         let monitor_zid = monitor.session.zid().to_string();
         panic!(
             "the monitor may read the IMU but received none ({} status messages); the access \
